@@ -1,0 +1,431 @@
+"""Compiled hot loops of the engine: minimal fits, residuals, scoring and verification.
+
+Everything here is numba ``@njit`` code on plain arrays, free of Python objects. A model is
+named by an integer ``kind`` (see the constants) so that one compiled kernel serves every
+built-in model; the branch on ``kind`` is taken once per point and predicted perfectly.
+
+Determinism: batch kernels run one hypothesis per thread (``prange`` over hypotheses), each
+hypothesis evaluated sequentially, so results do not depend on the number of threads.
+Whole-data reductions use a fixed number of chunks, summed in order, for the same reason.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+# Model kinds.
+LINE2D = 0
+LINE3D = 1
+PLANE = 2
+SPHERE = 3
+RIGID = 4
+
+# Scorers.
+SCORE_RANSAC = 0
+SCORE_MSAC = 1
+SCORE_MLESAC = 2
+SCORE_LMEDS = 3
+
+# Verifiers.
+VERIFY_NONE = 0
+VERIFY_SPRT = 1
+VERIFY_TDD = 2
+
+# Status of a minimal sample.
+STATUS_OK = 0
+STATUS_DEGENERATE = 1
+STATUS_PRETEST = 2  # rejected by a cheap test before fitting (e.g. edge lengths)
+
+# Sine of the smallest angle a minimal sample may span before it counts as degenerate.
+_DEGENERATE_SIN = 1e-7
+_REDUCTION_CHUNKS = 64
+_EM_ITERATIONS = 8
+
+
+@njit(cache=True, inline="always")
+def residual_sq(kind, p, data, i):  # pragma: no cover - compiled
+    """Squared residual of row ``i`` of ``data`` under the model with parameters ``p``."""
+    if kind == PLANE:
+        r = p[0] * data[i, 0] + p[1] * data[i, 1] + p[2] * data[i, 2] + p[3]
+        return r * r
+    elif kind == RIGID:
+        x = data[i, 0]
+        y = data[i, 1]
+        z = data[i, 2]
+        ex = p[0] * x + p[1] * y + p[2] * z + p[9] - data[i, 3]
+        ey = p[3] * x + p[4] * y + p[5] * z + p[10] - data[i, 4]
+        ez = p[6] * x + p[7] * y + p[8] * z + p[11] - data[i, 5]
+        return ex * ex + ey * ey + ez * ez
+    elif kind == LINE3D:
+        vx = data[i, 0] - p[0]
+        vy = data[i, 1] - p[1]
+        vz = data[i, 2] - p[2]
+        t = vx * p[3] + vy * p[4] + vz * p[5]
+        r = vx * vx + vy * vy + vz * vz - t * t
+        return r if r > 0.0 else 0.0
+    elif kind == LINE2D:
+        vx = data[i, 0] - p[0]
+        vy = data[i, 1] - p[1]
+        c = vx * p[3] - vy * p[2]
+        return c * c
+    else:  # SPHERE
+        dx = data[i, 0] - p[0]
+        dy = data[i, 1] - p[1]
+        dz = data[i, 2] - p[2]
+        r = math.sqrt(dx * dx + dy * dy + dz * dz) - p[3]
+        return r * r
+
+
+@njit(cache=True)
+def _fit_plane3(data, s, out):  # pragma: no cover - compiled
+    i0, i1, i2 = s[0], s[1], s[2]
+    ax = data[i1, 0] - data[i0, 0]
+    ay = data[i1, 1] - data[i0, 1]
+    az = data[i1, 2] - data[i0, 2]
+    bx = data[i2, 0] - data[i0, 0]
+    by = data[i2, 1] - data[i0, 1]
+    bz = data[i2, 2] - data[i0, 2]
+    nx = ay * bz - az * by
+    ny = az * bx - ax * bz
+    nz = ax * by - ay * bx
+    nn = math.sqrt(nx * nx + ny * ny + nz * nz)
+    la = math.sqrt(ax * ax + ay * ay + az * az)
+    lb = math.sqrt(bx * bx + by * by + bz * bz)
+    if nn <= _DEGENERATE_SIN * la * lb or nn == 0.0:
+        return STATUS_DEGENERATE
+    nx /= nn
+    ny /= nn
+    nz /= nn
+    out[0] = nx
+    out[1] = ny
+    out[2] = nz
+    out[3] = -(nx * data[i0, 0] + ny * data[i0, 1] + nz * data[i0, 2])
+    return STATUS_OK
+
+
+@njit(cache=True)
+def _fit_line(data, s, dim, out):  # pragma: no cover - compiled
+    i0, i1 = s[0], s[1]
+    nn = 0.0
+    scale = 0.0
+    for k in range(dim):
+        d = data[i1, k] - data[i0, k]
+        nn += d * d
+        scale += abs(data[i0, k]) + abs(data[i1, k])
+    nn = math.sqrt(nn)
+    if nn <= 1e-12 * scale or nn == 0.0:
+        return STATUS_DEGENERATE
+    for k in range(dim):
+        out[k] = data[i0, k]
+        out[dim + k] = (data[i1, k] - data[i0, k]) / nn
+    return STATUS_OK
+
+
+@njit(cache=True)
+def _fit_sphere4(data, s, out):  # pragma: no cover - compiled
+    # Centre c solves 2 q_k . c' = |q_k|^2 with q_k = p_k - p_0 and c = p_0 + c'.
+    a = np.empty((3, 3))
+    b = np.empty(3)
+    norms = 1.0
+    for k in range(3):
+        sq = 0.0
+        for j in range(3):
+            q = data[s[k + 1], j] - data[s[0], j]
+            a[k, j] = q
+            sq += q * q
+        b[k] = 0.5 * sq
+        norms *= math.sqrt(sq)
+    det = (
+        a[0, 0] * (a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1])
+        - a[0, 1] * (a[1, 0] * a[2, 2] - a[1, 2] * a[2, 0])
+        + a[0, 2] * (a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0])
+    )
+    if abs(det) <= _DEGENERATE_SIN * norms or det == 0.0:
+        return STATUS_DEGENERATE
+    # Cramer's rule.
+    c = np.empty(3)
+    for col in range(3):
+        m = a.copy()
+        for k in range(3):
+            m[k, col] = b[k]
+        dc = (
+            m[0, 0] * (m[1, 1] * m[2, 2] - m[1, 2] * m[2, 1])
+            - m[0, 1] * (m[1, 0] * m[2, 2] - m[1, 2] * m[2, 0])
+            + m[0, 2] * (m[1, 0] * m[2, 1] - m[1, 1] * m[2, 0])
+        )
+        c[col] = dc / det
+    out[0] = data[s[0], 0] + c[0]
+    out[1] = data[s[0], 1] + c[1]
+    out[2] = data[s[0], 2] + c[2]
+    out[3] = math.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2])
+    return STATUS_OK
+
+
+@njit(cache=True)
+def _triangle_degenerate(data, s, off):  # pragma: no cover - compiled
+    ax = data[s[1], off] - data[s[0], off]
+    ay = data[s[1], off + 1] - data[s[0], off + 1]
+    az = data[s[1], off + 2] - data[s[0], off + 2]
+    bx = data[s[2], off] - data[s[0], off]
+    by = data[s[2], off + 1] - data[s[0], off + 1]
+    bz = data[s[2], off + 2] - data[s[0], off + 2]
+    nx = ay * bz - az * by
+    ny = az * bx - ax * bz
+    nz = ax * by - ay * bx
+    nn = math.sqrt(nx * nx + ny * ny + nz * nz)
+    la = math.sqrt(ax * ax + ay * ay + az * az)
+    lb = math.sqrt(bx * bx + by * by + bz * bz)
+    return nn <= _DEGENERATE_SIN * la * lb or nn == 0.0
+
+
+@njit(cache=True)
+def _edge_lengths_agree(data, s, m, ratio):  # pragma: no cover - compiled
+    for a in range(m):
+        for b in range(a + 1, m):
+            ds = 0.0
+            dt = 0.0
+            for k in range(3):
+                u = data[s[a], k] - data[s[b], k]
+                v = data[s[a], 3 + k] - data[s[b], 3 + k]
+                ds += u * u
+                dt += v * v
+            ds = math.sqrt(ds)
+            dt = math.sqrt(dt)
+            if ds < ratio * dt or dt < ratio * ds:
+                return False
+    return True
+
+
+@njit(cache=True)
+def kabsch(src, tgt, w, out):  # pragma: no cover - compiled
+    """Weighted least-squares rotation and translation with ``tgt ~ R src + t``.
+
+    ``src`` and ``tgt`` are (m, 3), ``w`` (m,) non-negative weights. Writes R row-major
+    then t into ``out`` (12,). Returns False when the weights sum to zero.
+    """
+    m = src.shape[0]
+    ws = 0.0
+    cs = np.zeros(3)
+    ct = np.zeros(3)
+    for i in range(m):
+        ws += w[i]
+        for k in range(3):
+            cs[k] += w[i] * src[i, k]
+            ct[k] += w[i] * tgt[i, k]
+    if ws <= 0.0:
+        return False
+    for k in range(3):
+        cs[k] /= ws
+        ct[k] /= ws
+    h = np.zeros((3, 3))
+    for i in range(m):
+        for a in range(3):
+            sa = src[i, a] - cs[a]
+            for b in range(3):
+                h[a, b] += w[i] * sa * (tgt[i, b] - ct[b])
+    u, _, vt = np.linalg.svd(h)
+    # R = V diag(1, 1, det(V U^T)) U^T  (the reflection fix)
+    v = vt.T
+    ut = u.T
+    r = v @ ut
+    det = (
+        r[0, 0] * (r[1, 1] * r[2, 2] - r[1, 2] * r[2, 1])
+        - r[0, 1] * (r[1, 0] * r[2, 2] - r[1, 2] * r[2, 0])
+        + r[0, 2] * (r[1, 0] * r[2, 1] - r[1, 1] * r[2, 0])
+    )
+    if det < 0.0:
+        for a in range(3):
+            v[a, 2] = -v[a, 2]
+        r = v @ ut
+    for a in range(3):
+        for b in range(3):
+            out[3 * a + b] = r[a, b]
+    for a in range(3):
+        out[9 + a] = ct[a] - (r[a, 0] * cs[0] + r[a, 1] * cs[1] + r[a, 2] * cs[2])
+    return True
+
+
+@njit(cache=True)
+def _fit_rigid3(data, s, m, edge_ratio, out):  # pragma: no cover - compiled
+    if edge_ratio > 0.0 and not _edge_lengths_agree(data, s, m, edge_ratio):
+        return STATUS_PRETEST
+    if _triangle_degenerate(data, s, 0) or _triangle_degenerate(data, s, 3):
+        return STATUS_DEGENERATE
+    src = np.empty((m, 3))
+    tgt = np.empty((m, 3))
+    w = np.ones(m)
+    for i in range(m):
+        for k in range(3):
+            src[i, k] = data[s[i], k]
+            tgt[i, k] = data[s[i], 3 + k]
+    if not kabsch(src, tgt, w, out):
+        return STATUS_DEGENERATE
+    return STATUS_OK
+
+
+@njit(cache=True, parallel=True)
+def fit_minimal_batch(kind, data, samples, edge_ratio, params, status):  # pragma: no cover
+    """Fit one model per row of ``samples`` (B, s) into ``params`` (B, P); ``status`` (B,)."""
+    n = samples.shape[0]
+    for h in prange(n):
+        s = samples[h]
+        out = params[h]
+        if kind == PLANE:
+            status[h] = _fit_plane3(data, s, out)
+        elif kind == RIGID:
+            status[h] = _fit_rigid3(data, s, s.shape[0], edge_ratio, out)
+        elif kind == LINE3D:
+            status[h] = _fit_line(data, s, 3, out)
+        elif kind == LINE2D:
+            status[h] = _fit_line(data, s, 2, out)
+        else:
+            status[h] = _fit_sphere4(data, s, out)
+
+
+@njit(cache=True)
+def _mixture_nll(buf, n, sigma_sq, dof, nu):  # pragma: no cover - compiled
+    """MLESAC: EM estimate of the inlier ratio, then the negative log-likelihood."""
+    norm = (2.0 * math.pi * sigma_sq) ** (-0.5 * dof)
+    p_out = 1.0 / nu
+    gamma = 0.5
+    for _ in range(_EM_ITERATIONS):
+        acc = 0.0
+        for j in range(n):
+            pi = gamma * norm * math.exp(-0.5 * buf[j] / sigma_sq)
+            po = (1.0 - gamma) * p_out
+            acc += pi / (pi + po)
+        gamma = acc / n
+        if gamma < 1e-9:
+            gamma = 1e-9
+        elif gamma > 1.0 - 1e-9:
+            gamma = 1.0 - 1e-9
+    nll = 0.0
+    for j in range(n):
+        pi = gamma * norm * math.exp(-0.5 * buf[j] / sigma_sq)
+        nll -= math.log(pi + (1.0 - gamma) * p_out)
+    return nll, gamma
+
+
+@njit(cache=True)
+def _lmeds_cost(buf, n, sample_size):  # pragma: no cover - compiled
+    """LMedS: the median squared residual and the inliers within 2.5 robust sigmas."""
+    med = np.median(buf[:n])
+    sigma = 1.4826 * (1.0 + 5.0 / max(n - sample_size, 1)) * math.sqrt(med)
+    cut = (2.5 * sigma) ** 2
+    cnt = 0
+    for j in range(n):
+        if buf[j] <= cut:
+            cnt += 1
+    return med, cnt
+
+
+@njit(cache=True)
+def _score_one(kind, p, data, thr_sq, scorer, sample_size, sigma_sq, dof, nu,
+               verifier, log_a, log_in, log_out, tdd_idx):  # pragma: no cover - compiled
+    """Verify and score one hypothesis. Returns (cost, inliers, evaluated, rejected, aux)."""
+    n = data.shape[0]
+    if verifier == VERIFY_TDD:
+        for j in range(tdd_idx.shape[0]):
+            if residual_sq(kind, p, data, tdd_idx[j]) > thr_sq:
+                return np.inf, 0, tdd_idx.shape[0], True, 0.0
+    need_buf = scorer == SCORE_MLESAC or scorer == SCORE_LMEDS
+    buf = np.empty(n if need_buf else 0)
+    inl = 0
+    cost = 0.0
+    lam = 0.0
+    for j in range(n):
+        r2 = residual_sq(kind, p, data, j)
+        if need_buf:
+            buf[j] = r2
+        if r2 <= thr_sq:
+            inl += 1
+            cost += r2
+            lam += log_in
+        else:
+            cost += thr_sq
+            lam += log_out
+        if verifier == VERIFY_SPRT and lam > log_a:
+            return np.inf, inl, j + 1, True, 0.0
+    aux = 0.0
+    if scorer == SCORE_RANSAC:
+        cost = -float(inl)
+    elif scorer == SCORE_MLESAC:
+        cost, aux = _mixture_nll(buf, n, sigma_sq, dof, nu)
+    elif scorer == SCORE_LMEDS:
+        cost, inl = _lmeds_cost(buf, n, sample_size)
+    return cost, inl, n, False, aux
+
+
+@njit(cache=True, parallel=True)
+def score_batch(kind, params, status, data, thr_sq, scorer, sample_size, sigma_sq, dof, nu,
+                verifier, log_a, log_in, log_out, tdd_idx,
+                cost, inliers, evaluated, rejected, aux):  # pragma: no cover - compiled
+    """Verify and score every hypothesis with ``status == STATUS_OK``; others get cost inf."""
+    b = params.shape[0]
+    for h in prange(b):
+        if status[h] != STATUS_OK:
+            cost[h] = np.inf
+            inliers[h] = 0
+            evaluated[h] = 0
+            rejected[h] = False
+            aux[h] = 0.0
+            continue
+        c, i, e, r, a = _score_one(kind, params[h], data, thr_sq, scorer, sample_size, sigma_sq,
+                                   dof, nu, verifier, log_a, log_in, log_out, tdd_idx[h])
+        cost[h] = c
+        inliers[h] = i
+        evaluated[h] = e
+        rejected[h] = r
+        aux[h] = a
+
+
+@njit(cache=True, parallel=True)
+def residuals_sq_all(kind, p, data, out):  # pragma: no cover - compiled
+    """Squared residuals of every row of ``data`` under one model."""
+    n = data.shape[0]
+    for j in prange(n):
+        out[j] = residual_sq(kind, p, data, j)
+
+
+@njit(cache=True, parallel=True)
+def truncated_sums(r2, thr_sq):  # pragma: no cover - compiled
+    """Inlier count and MSAC cost of squared residuals, summed in fixed chunks (deterministic)."""
+    n = r2.shape[0]
+    chunks = _REDUCTION_CHUNKS
+    cnt = np.zeros(chunks, dtype=np.int64)
+    acc = np.zeros(chunks)
+    step = (n + chunks - 1) // chunks
+    for c in prange(chunks):
+        lo = c * step
+        hi = min(n, lo + step)
+        k = 0
+        s = 0.0
+        for j in range(lo, hi):
+            v = r2[j]
+            if v <= thr_sq:
+                k += 1
+                s += v
+            else:
+                s += thr_sq
+        cnt[c] = k
+        acc[c] = s
+    total = 0.0
+    for c in range(chunks):
+        total += acc[c]
+    return cnt.sum(), total
+
+
+@njit(cache=True)
+def mixture_nll(r2, sigma_sq, dof, nu):  # pragma: no cover - compiled
+    """MLESAC cost and inlier ratio of squared residuals ``r2``."""
+    return _mixture_nll(r2, r2.shape[0], sigma_sq, dof, nu)
+
+
+@njit(cache=True)
+def lmeds_cost(r2, sample_size):  # pragma: no cover - compiled
+    """LMedS cost (median squared residual) and robust inlier count of ``r2``."""
+    buf = r2.copy()
+    return _lmeds_cost(buf, buf.shape[0], sample_size)
