@@ -12,7 +12,6 @@ import time
 from pathlib import Path
 from typing import Annotated, Any
 
-import click
 import numpy as np
 import typer
 from rich.console import Console
@@ -75,10 +74,12 @@ def fit(
     """Fit a plane, line or sphere robustly to the points of FILE."""
     from . import fitting
     from .io import read_points
+    from .ransac import warmup
 
     if threshold is None and method is not MethodName.lmeds:
-        raise click.UsageError(f"--threshold is required with --method {method.value}")
+        raise typer.BadParameter(f"--threshold is required with --method {method.value}")
     pts = read_points(file)
+    warmup()  # load the compiled kernels first, so that the time reported is the fit's
     fn = {"plane": fitting.fit_plane, "line": fitting.fit_line, "sphere": fitting.fit_sphere}[model.value]
     res = fn(pts, threshold, method=method.value, confidence=confidence, max_iterations=max_iterations,
              seed=seed)
@@ -160,16 +161,14 @@ def main(argv: list[str] | None = None) -> int:
     prog = "scanreg"
     try:
         rv = app(args=argv, prog_name=prog, standalone_mode=False)
-    except click.exceptions.Exit as exc:
+    except typer.Exit as exc:
         return int(exc.exit_code)
-    except click.exceptions.Abort:
+    except typer.Abort:
         print(f"{prog}: aborted", file=sys.stderr)
         return 130
-    except click.exceptions.UsageError as exc:
-        print(f"{prog}: error: {_line(exc.format_message())}", file=sys.stderr)
-        return 2
-    except click.exceptions.ClickException as exc:
-        print(f"{prog}: error: {_line(exc.format_message())}", file=sys.stderr)
+    except typer.TyperException as exc:  # usage errors: bad option, bad value, unknown command
+        text = exc.format_message() if hasattr(exc, "format_message") else str(exc)
+        print(f"{prog}: error: {_line(text)}", file=sys.stderr)
         return 2
     except NoConsensusError as exc:
         print(f"{prog}: no result: {_line(exc)}", file=sys.stderr)

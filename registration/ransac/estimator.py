@@ -248,7 +248,11 @@ def ransac(
     reason = StopReason.MAX_ITERATIONS
     deadline = None if stop.time_budget is None else t_start + stop.time_budget
     log_a = log_in = log_out = 0.0
-    sampler_bound = math.inf
+    sampler_bound: float | None = None
+    own_bound = bool(getattr(run, "has_own_bound", False))
+    # LMedS counts as inliers everything within 2.5 robust sigmas, which for a wrong model is
+    # nearly everything: its stopping rule assumes at most 50 % outliers, as LMedS itself does.
+    w_cap = 0.5 if isinstance(scorer_obj, Lmeds) else 1.0
 
     while t < stop.max_iterations:
         if deadline is not None and time.perf_counter() >= deadline:
@@ -280,14 +284,14 @@ def ransac(
         idx = np.maximum.accumulate(np.where(improved, np.arange(b), -1))
         run_inl = np.where(idx >= 0, inl[np.maximum(idx, 0)], best_inl)
         alpha = sprt.false_rejection if sprt is not None else 0.0
-        w = run_inl / n
+        w = np.minimum(run_inl / n, w_cap)
         with np.errstate(divide="ignore"):
             p_good = np.minimum(w, 1.0) ** s * (1.0 - alpha)
             bounds = np.where(p_good >= 1.0, 0.0,
                               math.log(1.0 - stop.confidence) / np.log1p(-np.minimum(p_good, 1.0 - 1e-16)))
         bounds = np.where(w <= 0, np.inf, bounds)
         iters = t + np.arange(1, b + 1)
-        fire_bound = (iters >= bounds) & (iters >= stop.min_iterations) & (run_inl >= need)
+        fire_bound = (iters >= bounds) & (iters >= stop.min_iterations) & (run_inl >= need) & (not own_bound)
         fire_cons = np.zeros(b, dtype=bool)
         if stop.stop_inliers is not None:
             fire_cons = (run_inl >= stop.stop_inliers) & (iters >= stop.min_iterations)
@@ -315,7 +319,8 @@ def ransac(
             best_mask = None
         if sprt is not None:
             rj = rejected[:b]
-            sprt.update(best_inl / n, int(inl[:b][rj].sum()), int(evaluated[:b][rj].sum()))
+            sprt.update(best_inl / n, int(inl[:b][rj].sum()), int(evaluated[:b][rj].sum()),
+                        all_rejected=best_params is None and counts["hyp"] > 0)
         if new_best and lo is not None and best_params is not None:
             ev = problem.evaluate(best_params)
             counts["lo"] += 1
@@ -327,14 +332,16 @@ def ransac(
                 best_mask = ev[2]
         if new_best:
             mask = best_mask if best_mask is not None else problem.evaluate(best_params)[2]
-            sb = run.stopping_bound(mask, stop.confidence)
-            sampler_bound = math.inf if sb is None else sb
+            sampler_bound = run.stopping_bound(mask, stop.confidence)
         if stop_now:
             break
         if stop.stop_inliers is not None and best_inl >= stop.stop_inliers and t >= stop.min_iterations:
             reason = StopReason.CONSENSUS
             break
-        bound = min(iteration_bound(best_inl / n, s, stop.confidence, alpha), sampler_bound)
+        if sampler_bound is not None:  # the sampler knows its own odds of an all-inlier sample
+            bound = sampler_bound
+        else:
+            bound = iteration_bound(min(best_inl / n, w_cap), s, stop.confidence, alpha)
         if best_inl >= need and t >= max(bound, stop.min_iterations):
             reason = StopReason.CONFIDENCE
             break
@@ -353,9 +360,17 @@ def ransac(
     if final_refit and best_inl > s:
         p = problem.refit(arr[best_mask], None)
         if p is not None and np.isfinite(p).all():
-            ev2 = problem.evaluate(p)
-            if ev2[0] <= best_cost:
-                best_params, (best_cost, best_inl, best_mask, best_aux) = p, ev2
+            if isinstance(scorer_obj, Lmeds):
+                # Rousseeuw's reweighted least squares: the LMedS fit fixes the robust scale,
+                # least squares on the points within 2.5 sigma gives the model.
+                cut_sq = _lmeds_threshold(ev, problem) ** 2
+                r2 = problem.r2(p)
+                best_params, best_mask = p, r2 <= cut_sq
+                best_cost, best_inl = float(np.median(r2)), int(best_mask.sum())
+            else:
+                ev2 = problem.evaluate(p)
+                if ev2[0] <= best_cost:
+                    best_params, (best_cost, best_inl, best_mask, best_aux) = p, ev2
     if best_inl < need:
         msg = f"no consensus: the best of {counts['hyp']} hypotheses has {best_inl} inliers, need {need}"
         raise NoConsensusError(msg)

@@ -17,6 +17,7 @@ from pydantic import Field
 
 from ..errors import InvalidInputError
 from ..settings import Settings
+from .stopping import iteration_bound
 
 __all__ = ["Sampler", "SamplerRun", "UniformSampler", "ProsacSampler", "WeightedSampler", "floyd_samples"]
 
@@ -75,8 +76,11 @@ class UniformSampler(Settings):
 
 
 class _WeightedRun:
+    has_own_bound = True
+
     def __init__(self, weights: NDArray[np.float64], s: int, rng: np.random.Generator) -> None:
-        self.cdf = np.cumsum(weights / weights.sum())
+        self.prob = weights / weights.sum()
+        self.cdf = np.cumsum(self.prob)
         self.cdf[-1] = 1.0
         self.s, self.rng = s, rng
 
@@ -91,7 +95,8 @@ class _WeightedRun:
             out[dup] = np.searchsorted(self.cdf, self.rng.random((k, self.s)), side="right")
 
     def stopping_bound(self, inlier_mask: NDArray[np.bool_], confidence: float) -> float | None:
-        return None
+        """The adaptive bound with the probability mass of the inliers under these weights."""
+        return iteration_bound(float(self.prob[inlier_mask].sum()), self.s, confidence)
 
 
 class WeightedSampler(Settings):
@@ -131,6 +136,8 @@ def _prosac_growth(n: int, m: int, t_n: float) -> NDArray[np.float64]:
 
 
 class _ProsacRun:
+    has_own_bound = True
+
     def __init__(self, n: int, s: int, rng: np.random.Generator, order: IntArray, cfg: ProsacSampler) -> None:
         self.n, self.s, self.rng, self.order, self.cfg = n, s, rng, order, cfg
         self.growth = _prosac_growth(n, s, float(cfg.max_prosac_samples))

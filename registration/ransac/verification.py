@@ -35,8 +35,8 @@ class Sprt(Verifier):
     """SPRT settings. ``epsilon`` and ``delta`` are the starting guesses; ``model_cost`` is the
     time to fit one hypothesis in units of one point's residual (``t_M`` in the paper)."""
 
-    epsilon: float = Field(0.1, gt=0, lt=1)
-    delta: float = Field(0.01, gt=0, lt=1)
+    epsilon: float = Field(0.02, gt=0, lt=1)
+    delta: float = Field(0.002, gt=0, lt=1)
     model_cost: float = Field(200.0, gt=0)
     models_per_sample: float = Field(1.0, gt=0)
 
@@ -72,11 +72,19 @@ class SprtState:
         self.log_out = math.log((1 - d) / (1 - e))
         self.num_tests += 1
 
-    def update(self, best_inlier_ratio: float, rejected_inliers: int, rejected_evaluated: int) -> None:
-        """After a batch: follow the best model's inlier ratio and the rejected ones' ratio."""
+    def update(self, best_inlier_ratio: float, rejected_inliers: int, rejected_evaluated: int,
+               all_rejected: bool = False) -> None:
+        """After a batch: follow the best model's inlier ratio and the rejected ones' ratio.
+
+        ``all_rejected`` says no hypothesis has passed yet: the guess of ``epsilon`` was too
+        high for this data, so it is halved (down to twice ``delta``).
+        """
         self._rej_inliers += rejected_inliers
         self._rej_evaluated += rejected_evaluated
         changed = False
+        if all_rejected and self.epsilon > 2.0 * self.delta * 1.01:
+            self.epsilon = max(0.5 * self.epsilon, 2.0 * self.delta)
+            changed = True
         if best_inlier_ratio > self.epsilon:
             self.epsilon = min(best_inlier_ratio, 1 - 1e-9)
             changed = True
