@@ -36,6 +36,7 @@ import gc
 import math
 import os
 import platform
+import resource
 import shlex
 import statistics
 import subprocess
@@ -166,6 +167,17 @@ def timed(fn: Callable[[], T]) -> tuple[T, float]:
     gc.collect()
     t0 = time.perf_counter()
     out = fn()
+    return out, time.perf_counter() - t0
+
+
+def timed_or_error(fn: Callable[[], T], errors: tuple[type[Exception], ...]) -> tuple[T | Exception, float]:
+    """Like :func:`timed`, but an expected failure is returned (and timed) instead of raised."""
+    gc.collect()
+    t0 = time.perf_counter()
+    try:
+        out: T | Exception = fn()
+    except errors as e:
+        out = e
     return out, time.perf_counter() - t0
 
 
@@ -304,7 +316,37 @@ def reproduce_command() -> str:
     return shlex.join([rel(sys.executable), rel(sys.argv[0]), *sys.argv[1:]])
 
 
-def machine_header(cfg: Config, started: dt.datetime, load: tuple[float, float, float]) -> list[str]:
+@dataclass(frozen=True)
+class CpuSnapshot:
+    """Machine-wide busy CPU time and this process's own CPU time, in seconds."""
+
+    wall: float
+    machine_busy: float | None
+    own: float
+    load: tuple[float, float, float]
+
+    @staticmethod
+    def take() -> CpuSnapshot:
+        busy: float | None = None
+        try:
+            fields = Path("/proc/stat").read_text().splitlines()[0].split()[1:]
+            # user nice system idle iowait irq softirq steal ...: busy excludes idle and iowait
+            vals = [int(v) for v in fields[:8]]
+            busy = (sum(vals) - vals[3] - vals[4]) / os.sysconf("SC_CLK_TCK")
+        except (OSError, ValueError, IndexError):
+            pass
+        ru = resource.getrusage(resource.RUSAGE_SELF)
+        return CpuSnapshot(time.perf_counter(), busy, ru.ru_utime + ru.ru_stime, os.getloadavg())
+
+
+def interference(start: CpuSnapshot, end: CpuSnapshot) -> float | None:
+    """CPU-seconds other processes used during the run, or None if unknown."""
+    if start.machine_busy is None or end.machine_busy is None:
+        return None
+    return max(0.0, (end.machine_busy - start.machine_busy) - (end.own - start.own))
+
+
+def machine_header(cfg: Config, started: dt.datetime, start: CpuSnapshot, end: CpuSnapshot) -> list[str]:
     mem = _memory_gib()
     phys = _physical_cores()
     try:
@@ -316,6 +358,10 @@ def machine_header(cfg: Config, started: dt.datetime, load: tuple[float, float, 
     except ValueError:
         layer = "not initialised"
     omp = os.environ.get("OMP_NUM_THREADS", "unset")
+    load_start, load_end = start.load, end.load
+    other = interference(start, end)
+    wall = end.wall - start.wall
+    share = other / (wall * max(usable, 1)) if other is not None and wall > 0 else None
     lines = [
         "# scanreg RANSAC engine vs peers",
         "",
@@ -323,7 +369,8 @@ def machine_header(cfg: Config, started: dt.datetime, load: tuple[float, float, 
         f"- CPU: {_cpu_model()}; {os.cpu_count()} logical CPUs"
         + (f", {phys} physical cores" if phys else "") + f", {usable} usable by this process",
         f"- Memory: {mem:.1f} GiB" if mem is not None else "- Memory: unknown",
-        f"- Load average at start (1/5/15 min): {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f}",
+        f"- Load average (1/5/15 min) at start: {load_start[0]:.2f} / {load_start[1]:.2f} / {load_start[2]:.2f}; "
+        f"at end: {load_end[0]:.2f} / {load_end[1]:.2f} / {load_end[2]:.2f}",
         f"- OS: {platform.platform()}",
         f"- Python {platform.python_version()}, numpy {np.__version__}, scipy {scipy.__version__}, "
         f"numba {numba.__version__} (threading layer {layer}, {numba.get_num_threads()} threads), "
@@ -331,6 +378,18 @@ def machine_header(cfg: Config, started: dt.datetime, load: tuple[float, float, 
         f"- OMP_NUM_THREADS: {omp}",
         f"- scanreg revision: {_git_revision()}",
         f"- Mode: {'quick (reduced sizes)' if cfg.quick else 'full size'}",
+        (f"- Other processes used {other:.1f} CPU-s during the {wall:.0f} s run "
+         f"({share:.0%} of the machine's {usable} CPUs)" if other is not None and share is not None
+         else "- CPU use by other processes: unknown"),
+    ]
+    if share is not None and share > 0.05:
+        lines += [
+            "",
+            f"> **Warning:** other processes used {share:.0%} of the CPUs during this run, so the engines "
+            "competed with them and these timings are pessimistic and noisy (multi-threaded kernels "
+            "suffer most). Rerun on an idle machine before quoting them.",
+        ]
+    lines += [
         "",
         "Reproduce (from the repository root):",
         "",
@@ -404,6 +463,7 @@ class PlaneFit:
     reported_inliers: int
     iterations: int | None
     capped: bool = False  # stopped at its iteration cap
+    failed: bool = False  # raised instead of returning a plane (its time is still counted)
 
 
 @dataclass(frozen=True)
@@ -419,11 +479,10 @@ class PlaneRow:
 
 
 def scanreg_plane(points: FloatArray, thr: float, cfg: Config, seed: int) -> PlaneFit:
-    try:
-        r, s = timed(lambda: fit_plane(points, thr, method="msac", confidence=cfg.confidence,
-                                       max_iterations=cfg.max_iterations, seed=seed))
-    except ScanregError:
-        return PlaneFit(math.nan, np.full(4, np.nan), 0, None)
+    r, s = timed_or_error(lambda: fit_plane(points, thr, method="msac", confidence=cfg.confidence,
+                                            max_iterations=cfg.max_iterations, seed=seed), (ScanregError,))
+    if isinstance(r, Exception):
+        return PlaneFit(s, np.full(4, np.nan), 0, None, failed=True)
     return PlaneFit(s, unit_plane(r.model), r.num_inliers, r.num_iterations,
                     r.stop_reason.value == "max_iterations")
 
@@ -444,10 +503,9 @@ def sklearn_plane(points: FloatArray, axis: int, thr: float, cfg: Config, seed: 
     reg = RANSACRegressor(LinearRegression(), min_samples=3, residual_threshold=thr,
                           stop_probability=cfg.confidence, max_trials=cfg.sklearn_max_trials,
                           random_state=seed)
-    try:
-        _, s = timed(lambda: reg.fit(x, y))
-    except ValueError:  # no valid consensus set
-        return PlaneFit(math.nan, np.full(4, np.nan), 0, None)
+    out, s = timed_or_error(lambda: reg.fit(x, y), (ValueError,))  # ValueError: no consensus set
+    if isinstance(out, Exception):
+        return PlaneFit(s, np.full(4, np.nan), 0, None, failed=True)
     coef = reg.estimator_.coef_
     plane = np.zeros(4)
     plane[axis] = 1.0
@@ -460,7 +518,7 @@ def sklearn_plane(points: FloatArray, axis: int, thr: float, cfg: Config, seed: 
 
 def summarise_plane(method: str, fits: Sequence[PlaneFit], points: FloatArray, truth: FloatArray,
                     thr: float, note: str) -> PlaneRow:
-    ok = [f for f in fits if math.isfinite(f.seconds)]
+    ok = [f for f in fits if not f.failed]
     its = [f.iterations for f in ok if f.iterations is not None]
     failed = len(fits) - len(ok)
     capped = sum(f.capped for f in ok)
@@ -472,7 +530,7 @@ def summarise_plane(method: str, fits: Sequence[PlaneFit], points: FloatArray, t
     return PlaneRow(
         method=method,
         runs=len(fits),
-        seconds=median([f.seconds for f in ok]),
+        seconds=median([f.seconds for f in fits]),
         angle_deg=median([normal_error_deg(f.plane, truth) for f in fits]),
         reported_inliers=median([float(f.reported_inliers) for f in fits]),
         recount=median([float(recount(points, f.plane, thr)) for f in fits]),
@@ -650,12 +708,12 @@ def _o3d_rigid_call(src: o3d.geometry.PointCloud, tgt: o3d.geometry.PointCloud,
 
 def scanreg_rigid(syn: synthetic.Synthetic, cfg: Config, seed: int) -> RigidFit:
     src, tgt = syn.data[:, :3], syn.data[:, 3:6]
-    try:
-        r, s = timed(lambda: estimate_rigid_transform(src, tgt, cfg.rigid_threshold, confidence=cfg.confidence,
-                                                      max_iterations=cfg.max_iterations,
-                                                      edge_length_ratio=cfg.edge_ratio, seed=seed))
-    except ScanregError as e:
-        return RigidFit(math.nan, 180.0, math.inf, 0, None, f"error: {type(e).__name__}")
+    r, s = timed_or_error(lambda: estimate_rigid_transform(src, tgt, cfg.rigid_threshold, confidence=cfg.confidence,
+                                                           max_iterations=cfg.max_iterations,
+                                                           edge_length_ratio=cfg.edge_ratio, seed=seed),
+                          (ScanregError,))
+    if isinstance(r, Exception):
+        return RigidFit(s, 180.0, math.inf, 0, None, f"raised {type(r).__name__}")
     rot, trans = pose_errors(np.asarray(r.transformation), np.asarray(syn.model))
     return RigidFit(s, rot, trans, r.num_inliers, r.num_iterations, r.stop_reason.value)
 
@@ -703,9 +761,8 @@ def bench_rigid(cfg: Config) -> RigidBench:
 
 
 def _rigid_stats(fits: Sequence[RigidFit]) -> tuple[int, float, float, float, float | None]:
-    ok_t = [f.seconds for f in fits if math.isfinite(f.seconds)]
     its = [float(f.iterations) for f in fits if f.iterations is not None]
-    return (sum(f.success for f in fits), median(ok_t), median([f.rot_deg for f in fits]),
+    return (sum(f.success for f in fits), median([f.seconds for f in fits]), median([f.rot_deg for f in fits]),
             median([f.trans_m for f in fits]), median(its) if its else None)
 
 
@@ -767,7 +824,6 @@ def render_rigid(cfg: Config, b: RigidBench) -> list[str]:
 
 @dataclass(frozen=True)
 class ScalingRow:
-    label: str
     runs: int
     seconds: float
     iterations: float
@@ -789,19 +845,18 @@ def scaling_plane_case(cfg: Config, n: int, outliers: float) -> ScalingRow:
     for r in range(cfg.repeats):
         syn = synthetic.plane_points(n, outliers, cfg.plane_noise, extent=cfg.plane_extent, seed=100 + r)
         truth = unit_plane(np.asarray(syn.model))
-        try:
-            res, s = timed(lambda: fit_plane(syn.data, cfg.plane_threshold, confidence=cfg.confidence,
-                                             max_iterations=cfg.max_iterations, seed=r))
-        except ScanregError as e:
-            reasons.append(f"error: {type(e).__name__}")
+        res, s = timed_or_error(lambda: fit_plane(syn.data, cfg.plane_threshold, confidence=cfg.confidence,
+                                                  max_iterations=cfg.max_iterations, seed=r), (ScanregError,))
+        secs.append(s)
+        if isinstance(res, Exception):
+            reasons.append(f"raised {type(res).__name__}")
             errs.append(90.0)
             continue
-        secs.append(s)
         its.append(float(res.num_iterations))
         errs.append(normal_error_deg(unit_plane(res.model), truth))
         reasons.append(res.stop_reason.value)
         pts_per_hyp.append(res.num_points_evaluated / max(res.num_hypotheses, 1))
-    return ScalingRow("", cfg.repeats, median(secs), median(its), fmt_num(median(errs), 4),
+    return ScalingRow(cfg.repeats, median(secs), median(its), fmt_num(median(errs), 4),
                       _stop_summary(reasons), median(pts_per_hyp))
 
 
@@ -810,9 +865,8 @@ def scaling_rigid_case(cfg: Config, outliers: float) -> ScalingRow:
     for s in range(cfg.seeds):
         syn = synthetic.correspondences(cfg.rigid_points, outliers, cfg.rigid_noise, seed=s)
         fits.append(scanreg_rigid(syn, cfg, seed=s))
-    ok_t = [f.seconds for f in fits if math.isfinite(f.seconds)]
     its = [float(f.iterations) for f in fits if f.iterations is not None]
-    return ScalingRow("", len(fits), median(ok_t), median(its),
+    return ScalingRow(len(fits), median([f.seconds for f in fits]), median(its),
                       f"{sum(f.success for f in fits)}/{len(fits)}", _stop_summary([f.stop_reason for f in fits]),
                       math.nan)
 
@@ -846,7 +900,7 @@ def _bound_note(bound: float, cap: int) -> str:
 
 def _scaling_sentence(rows: Sequence[ScalingRow], what: str) -> str:
     capped = sum(r.stop_reasons.count("max_iterations") > 0 for r in rows)
-    errors = sum("error" in r.stop_reasons for r in rows)
+    errors = sum("raised" in r.stop_reasons for r in rows)
     first, last = rows[0].seconds, rows[-1].seconds
     s = (f"No goal is set for this table; scanreg's median time goes from {fmt_time(first)} to "
          f"{fmt_time(last)} ({fmt_ratio(last / first)}) across {what}")
@@ -962,15 +1016,14 @@ def render_iterations(cfg: Config, plane: PlaneBench, rigid: RigidBench) -> list
 def main(argv: Sequence[str] | None = None) -> int:
     args, cfg = parse_args(argv)
     started = dt.datetime.now(dt.timezone.utc)
-    load = os.getloadavg()
-    t0 = time.perf_counter()
+    start = CpuSnapshot.take()
     w = run_warmup(cfg)
     plane = bench_plane(cfg)
     rigid = bench_rigid(cfg)
     scaling = bench_scaling(cfg)
-    total = time.perf_counter() - t0
+    end = CpuSnapshot.take()
     lines = [
-        *machine_header(cfg, started, load),
+        *machine_header(cfg, started, start, end),
         "",
         *render_warmup(w),
         "",
@@ -982,7 +1035,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "",
         *render_iterations(cfg, plane, rigid),
         "",
-        f"_Benchmark wall time: {fmt_time(total)}._",
+        f"_Benchmark wall time: {fmt_time(end.wall - start.wall)}._",
         "",
     ]
     text = "\n".join(lines)

@@ -1,4 +1,4 @@
-"""Reading point files: .npy, .ply, .pcd, .xyz/.txt/.pts. Bad files raise, never return empty.
+"""Reading point files: .npy, .ply, .pcd, KITTI .bin, .xyz/.txt/.pts. Bad files raise, never return empty.
 
 Open3D returns an empty cloud for a file it cannot read; this module checks for that and
 raises :class:`InvalidInputError` instead.
@@ -7,6 +7,7 @@ raises :class:`InvalidInputError` instead.
 from __future__ import annotations
 
 import logging
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -18,12 +19,14 @@ __all__ = ["read_points", "POINT_SUFFIXES"]
 
 log = logging.getLogger(__name__)
 
-POINT_SUFFIXES = (".npy", ".ply", ".pcd", ".xyz", ".txt", ".pts")
+POINT_SUFFIXES = (".npy", ".ply", ".pcd", ".bin", ".xyz", ".txt", ".pts")
 
 
 def _read_text(path: Path) -> NDArray[np.float64]:
     try:
-        arr = np.loadtxt(path, dtype=np.float64, ndmin=2, comments=("#", "//"))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "input contained no data": handled below
+            arr = np.loadtxt(path, dtype=np.float64, ndmin=2, comments=("#", "//"))
     except ValueError as exc:
         msg = f"{path}: not a whitespace-separated table of numbers ({exc})"
         raise InvalidInputError(msg) from None
@@ -46,6 +49,16 @@ def _read_npy(path: Path) -> NDArray[np.float64]:
         msg = f"{path}: array dtype {arr.dtype} is not numeric"
         raise InvalidInputError(msg)
     return np.asarray(arr[:, :3], dtype=np.float64)
+
+
+def _read_kitti_bin(path: Path) -> NDArray[np.float64]:
+    """KITTI velodyne scan: little-endian float32 rows (x, y, z, reflectance)."""
+    size = path.stat().st_size
+    if size % 16:
+        msg = f"{path}: {size} bytes is not a whole number of KITTI points (16 bytes each: x, y, z, r)"
+        raise InvalidInputError(msg)
+    raw = np.fromfile(path, dtype="<f4").reshape(-1, 4)
+    return raw[:, :3].astype(np.float64)
 
 
 def _read_open3d(path: Path) -> NDArray[np.float64]:
@@ -81,6 +94,8 @@ def read_points(path: str | Path) -> NDArray[np.float64]:
     suffix = p.suffix.lower()
     if suffix == ".npy":
         pts = _read_npy(p)
+    elif suffix == ".bin":
+        pts = _read_kitti_bin(p)
     elif suffix in (".ply", ".pcd"):
         pts = _read_open3d(p)
     elif suffix in (".xyz", ".txt", ".pts"):

@@ -56,3 +56,12 @@ def test_wrong_npy_shape(tmp_path: Path) -> None:
     np.save(tmp_path / "flat.npy", np.ones(9))
     with pytest.raises(InvalidInputError, match=r"shape \(9,\)"):
         read_points(tmp_path / "flat.npy")
+
+
+def test_kitti_bin(tmp_path: Path) -> None:
+    raw = np.hstack([PTS, np.full((50, 1), 0.5)]).astype("<f4")
+    raw.tofile(tmp_path / "scan.bin")
+    np.testing.assert_allclose(read_points(tmp_path / "scan.bin"), PTS, atol=1e-6)
+    (tmp_path / "cut.bin").write_bytes(raw.tobytes()[:-3])
+    with pytest.raises(InvalidInputError, match=r"797 bytes is not a whole number of KITTI points"):
+        read_points(tmp_path / "cut.bin")
