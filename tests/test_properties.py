@@ -60,9 +60,12 @@ def test_floyd_samples_are_uniform() -> None:
     rows = floyd_samples(np.random.default_rng(0), 10, 100_000, 3)
     counts = np.bincount(rows.ravel(), minlength=10)
     assert np.abs(counts / counts.sum() - 0.1).max() < 0.003
-    pairs = np.bincount(rows[:, 0] * 10 + rows[:, 1], minlength=100).reshape(10, 10)
-    off = pairs[~np.eye(10, dtype=bool)]
-    assert np.abs(off / off.sum() - 1 / 90).max() < 0.002  # ordered pairs are uniform too
+    # Floyd's algorithm draws uniform *sets* (positions within a row are not exchangeable):
+    # every one of the C(10, 3) = 120 sets is equally likely
+    srt = np.sort(rows, axis=1)
+    sets = np.unique(srt[:, 0] * 100 + srt[:, 1] * 10 + srt[:, 2], return_counts=True)[1]
+    assert sets.size == 120
+    assert np.abs(sets / sets.sum() - 1 / 120).max() < 0.0015
 
 
 @settings(max_examples=30, deadline=None)
