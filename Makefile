@@ -18,6 +18,7 @@ $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e '.[test,bench]'
+	@$(PY) -c "from registration.robust import warmup; print(f'engine kernels compiled in {warmup():.1f} s (once; cached on disk)')"
 	@touch $(STAMP)
 
 demo: $(STAMP)

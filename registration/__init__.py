@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from .errors import DegenerateDataError, InvalidInputError, NoConsensusError, ScanregError
 from .fitting import estimate_rigid_transform, fit_line, fit_plane, fit_planes, fit_sphere
-from .ransac import RansacResult, ransac
+from .robust import RansacResult, ransac
 
 __version__ = "0.1.0"
 

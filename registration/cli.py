@@ -74,7 +74,7 @@ def fit(
     """Fit a plane, line or sphere robustly to the points of FILE."""
     from . import fitting
     from .io import read_points
-    from .ransac import warmup
+    from .robust import warmup
 
     if threshold is None and method is not MethodName.lmeds:
         raise typer.BadParameter(f"--threshold is required with --method {method.value}")
@@ -106,7 +106,7 @@ def demo(
     """Run the engine on a generated outdoor scene: ground plane, buildings' walls, and a rigid
     transform from noisy correspondences with 90 % outliers."""
     from . import fitting, synthetic
-    from .ransac import Plane, warmup
+    from .robust import Plane, warmup
 
     console = Console()
     t0 = time.perf_counter()

@@ -1,7 +1,7 @@
 """One-call robust fits: planes, lines, spheres and rigid transforms from correspondences.
 
 Each function validates its input, picks the engine's policies from a few names and returns a
-:class:`~registration.ransac.RansacResult`.
+:class:`~registration.robust.RansacResult`.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .errors import InvalidInputError
-from .ransac import (
+from .robust import (
     Line2D,
     Line3D,
     Model,
@@ -27,7 +27,7 @@ from .ransac import (
     ransac,
     sequential_ransac,
 )
-from .ransac.models import validate_points
+from .robust.models import validate_points
 
 __all__ = ["fit_plane", "fit_planes", "fit_line", "fit_sphere", "estimate_rigid_transform"]
 

@@ -11,7 +11,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .errors import InvalidInputError
-from .ransac.estimator import as_generator
+from .robust.estimator import as_generator
 
 __all__ = [
     "Synthetic",

@@ -21,7 +21,7 @@ def shared_data() -> Path:
 
 @pytest.fixture(scope="session", autouse=True)
 def _warm_engine() -> None:
-    from registration.ransac import warmup
+    from registration.robust import warmup
 
     warmup()
 

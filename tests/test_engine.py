@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from registration import DegenerateDataError, NoConsensusError, fit_plane, fit_planes, synthetic
-from registration.ransac import (
+from registration.robust import (
     Line3D,
     Plane,
     RigidTransform,
@@ -21,7 +21,7 @@ from registration.ransac import (
     iteration_bound,
     ransac,
 )
-from registration.ransac import _kernels as K
+from registration.robust import _kernels as K
 
 from .conftest import normal_angle_deg
 

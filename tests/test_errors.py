@@ -15,7 +15,7 @@ from registration import (
     fit_sphere,
     synthetic,
 )
-from registration.ransac import LoRansac, Plane, ProsacSampler, Sprt, StoppingCriteria, WeightedSampler, ransac
+from registration.robust import LoRansac, Plane, ProsacSampler, Sprt, StoppingCriteria, WeightedSampler, ransac
 
 GOOD = synthetic.plane_points(200, 0.2, 0.01, seed=0).data
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from registration import estimate_rigid_transform, fit_line, fit_plane, fit_sphere, synthetic
-from registration.ransac import (
+from registration.robust import (
     Line2D,
     Plane,
     ProsacSampler,

@@ -7,8 +7,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from registration import synthetic
-from registration.ransac import Plane, RigidTransform, Sphere
-from registration.ransac.sampling import floyd_samples
+from registration.robust import Plane, RigidTransform, Sphere
+from registration.robust.sampling import floyd_samples
 
 seeds = st.integers(min_value=0, max_value=2**32 - 1)
 
