@@ -429,3 +429,22 @@ def lmeds_cost(r2, sample_size):  # pragma: no cover - compiled
     """LMedS cost (median squared residual) and robust inlier count of ``r2``."""
     buf = r2.copy()
     return _lmeds_cost(buf, buf.shape[0], sample_size)
+
+
+@njit(cache=True)
+def floyd_from_uniform(u, upper, out):  # pragma: no cover - compiled
+    """Floyd's sampling without replacement, driven by given uniforms ``u`` (B, s) in [0, 1).
+
+    Row ``h`` of ``out`` gets ``s`` distinct integers in ``[0, upper[h])``. The randomness comes
+    from the caller's seeded generator, so the draw is reproducible.
+    """
+    b, s = u.shape
+    for h in range(b):
+        for j in range(s):
+            bound = upper[h] - s + j + 1
+            r = min(np.int64(u[h, j] * bound), bound - 1)
+            for k in range(j):
+                if out[h, k] == r:
+                    r = bound - 1
+                    break
+            out[h, j] = r

@@ -36,7 +36,7 @@ log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
 _FIRST_BATCH = 32
 _POINT_BUDGET = 1 << 23  # residuals per batch that size the largest batch
-_MAX_BATCH = 4096
+_MAX_BATCH = 16384
 _MIN_BATCH = 8
 
 

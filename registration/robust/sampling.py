@@ -17,6 +17,7 @@ from pydantic import Field
 
 from ..errors import InvalidInputError
 from ..settings import Settings
+from . import _kernels as K
 from .stopping import iteration_bound
 
 __all__ = ["Sampler", "SamplerRun", "UniformSampler", "ProsacSampler", "WeightedSampler", "floyd_samples"]
@@ -45,15 +46,9 @@ def floyd_samples(rng: np.random.Generator, upper: IntArray | int, count: int, s
 
     Floyd's algorithm, vectorised over rows: exact sampling without replacement.
     """
-    up = np.broadcast_to(np.asarray(upper, dtype=np.int64), (count,))
+    up = np.ascontiguousarray(np.broadcast_to(np.asarray(upper, dtype=np.int64), (count,)))
     out = np.empty((count, size), dtype=np.int64)
-    for j in range(size):
-        bound = up - size + j + 1
-        r = (rng.random(count) * bound).astype(np.int64)
-        if j:
-            taken = (out[:, :j] == r[:, None]).any(axis=1)
-            r = np.where(taken, bound - 1, r)
-        out[:, j] = r
+    K.floyd_from_uniform(rng.random((count, size)), up, out)
     return out
 
 
