@@ -76,3 +76,19 @@ def test_residuals_are_distances(seed: int) -> None:
     res = model.residuals(np.asarray(s.model, dtype=float), model.prepare(s.data))
     assert (res >= 0).all()
     np.testing.assert_allclose(res[s.inlier_mask], 0.0, atol=1e-9)
+
+
+@settings(max_examples=200, deadline=None)
+@given(seed=seeds, noise=st.sampled_from([0.0, 0.01, 0.3]), mirrored=st.booleans())
+def test_closed_form_three_point_kabsch_equals_the_svd_solution(seed: int, noise: float, mirrored: bool) -> None:
+    from registration.robust import _kernels as K
+
+    rng = np.random.default_rng(seed)
+    src = rng.normal(size=(3, 3))
+    tgt = src @ synthetic.random_rotation(rng).T + rng.normal(size=3) + rng.normal(0, noise, (3, 3))
+    if mirrored:
+        tgt = tgt * np.array([1.0, 1.0, -1.0])
+    closed, svd = np.empty(12), np.empty(12)
+    assert K._kabsch3(np.hstack([src, tgt]), np.arange(3), closed)
+    assert K.kabsch(src, np.ascontiguousarray(tgt), np.ones(3), svd)
+    np.testing.assert_allclose(closed, svd, atol=1e-9)

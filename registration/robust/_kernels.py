@@ -183,6 +183,7 @@ def _triangle_degenerate(data, s, off):  # pragma: no cover - compiled
 
 @njit(cache=True)
 def _edge_lengths_agree(data, s, m, ratio):  # pragma: no cover - compiled
+    r2 = ratio * ratio
     for a in range(m):
         for b in range(a + 1, m):
             ds = 0.0
@@ -192,9 +193,7 @@ def _edge_lengths_agree(data, s, m, ratio):  # pragma: no cover - compiled
                 v = data[s[a], 3 + k] - data[s[b], 3 + k]
                 ds += u * u
                 dt += v * v
-            ds = math.sqrt(ds)
-            dt = math.sqrt(dt)
-            if ds < ratio * dt or dt < ratio * ds:
+            if ds < r2 * dt or dt < r2 * ds:
                 return False
     return True
 
@@ -249,11 +248,91 @@ def kabsch(src, tgt, w, out):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _triangle_frame(data, s, off, cen, frame):  # pragma: no cover - compiled
+    """Centroid and right-handed orthonormal frame (e1, e2, n) of a sample's triangle."""
+    for k in range(3):
+        cen[k] = (data[s[0], off + k] + data[s[1], off + k] + data[s[2], off + k]) / 3.0
+    ax = data[s[1], off] - data[s[0], off]
+    ay = data[s[1], off + 1] - data[s[0], off + 1]
+    az = data[s[1], off + 2] - data[s[0], off + 2]
+    bx = data[s[2], off] - data[s[0], off]
+    by = data[s[2], off + 1] - data[s[0], off + 1]
+    bz = data[s[2], off + 2] - data[s[0], off + 2]
+    la = math.sqrt(ax * ax + ay * ay + az * az)
+    nx = ay * bz - az * by
+    ny = az * bx - ax * bz
+    nz = ax * by - ay * bx
+    ln = math.sqrt(nx * nx + ny * ny + nz * nz)
+    e1x, e1y, e1z = ax / la, ay / la, az / la
+    nx, ny, nz = nx / ln, ny / ln, nz / ln
+    frame[0, 0], frame[0, 1], frame[0, 2] = e1x, e1y, e1z
+    frame[1, 0] = ny * e1z - nz * e1y
+    frame[1, 1] = nz * e1x - nx * e1z
+    frame[1, 2] = nx * e1y - ny * e1x
+    frame[2, 0], frame[2, 1], frame[2, 2] = nx, ny, nz
+
+
+@njit(cache=True)
+def _kabsch3(data, s, out):  # pragma: no cover - compiled
+    """Kabsch for a 3-correspondence sample in closed form (no SVD).
+
+    Three centred points span a plane, so the cross-covariance has rank 2 and the optimal
+    rotation maps the source triangle's normal to plus or minus the target's, with the best
+    2-D rotation in the plane: the same solution as the SVD with the reflection fix.
+    """
+    cs = np.empty(3)
+    ct = np.empty(3)
+    fs = np.empty((3, 3))  # rows e1, e2, n
+    ft = np.empty((3, 3))
+    _triangle_frame(data, s, 0, cs, fs)
+    _triangle_frame(data, s, 3, ct, ft)
+    # complex sums z = sum conj(a) b for the two proper choices of target frame
+    zr = 0.0
+    zi = 0.0
+    wr = 0.0
+    wi = 0.0
+    for i in range(3):
+        ax = ay = bx = by = 0.0
+        for k in range(3):
+            u = data[s[i], k] - cs[k]
+            v = data[s[i], 3 + k] - ct[k]
+            ax += u * fs[0, k]
+            ay += u * fs[1, k]
+            bx += v * ft[0, k]
+            by += v * ft[1, k]
+        zr += ax * bx + ay * by
+        zi += ax * by - ay * bx
+        wr += ax * bx - ay * by  # target frame (e1, -e2, -n)
+        wi += -ax * by - ay * bx
+    sign = 1.0
+    if wr * wr + wi * wi > zr * zr + zi * zi:
+        zr, zi, sign = wr, wi, -1.0
+    mag = math.sqrt(zr * zr + zi * zi)
+    if mag == 0.0:
+        return False
+    c = zr / mag
+    sn = zi / mag
+    # R = Ft^T R2 Fs, with Ft rows (f1, sign f2, sign n) and R2 the in-plane rotation
+    for a in range(3):
+        g1 = ft[0, a]
+        g2 = sign * ft[1, a]
+        g3 = sign * ft[2, a]
+        for b in range(3):
+            out[3 * a + b] = (g1 * (c * fs[0, b] - sn * fs[1, b]) + g2 * (sn * fs[0, b] + c * fs[1, b])
+                              + g3 * fs[2, b])
+    for a in range(3):
+        out[9 + a] = ct[a] - (out[3 * a] * cs[0] + out[3 * a + 1] * cs[1] + out[3 * a + 2] * cs[2])
+    return True
+
+
+@njit(cache=True)
 def _fit_rigid3(data, s, m, edge_ratio, out):  # pragma: no cover - compiled
     if edge_ratio > 0.0 and not _edge_lengths_agree(data, s, m, edge_ratio):
         return STATUS_PRETEST
     if _triangle_degenerate(data, s, 0) or _triangle_degenerate(data, s, 3):
         return STATUS_DEGENERATE
+    if m == 3:
+        return STATUS_OK if _kabsch3(data, s, out) else STATUS_DEGENERATE
     src = np.empty((m, 3))
     tgt = np.empty((m, 3))
     w = np.ones(m)
@@ -448,3 +527,60 @@ def floyd_from_uniform(u, upper, out):  # pragma: no cover - compiled
                     r = bound - 1
                     break
             out[h, j] = r
+
+
+@njit(cache=True)
+def scan_batch(cost, inliers, status, rejected, evaluated, best_cost, best_inliers, n, sample_size,
+               log_failure, alpha, w_cap, t0, min_iterations, need, stop_inliers, use_bound):  # pragma: no cover
+    """Walk a scored batch in order, as a sequential loop would, and find where it stops.
+
+    Follows the running best (by cost) and the adaptive bound
+    ``log(1 - p) / log(1 - w^s (1 - alpha))`` of its inlier ratio ``w`` (capped at ``w_cap``);
+    stops at the first hypothesis where the bound (if ``use_bound``) or the consensus size
+    ``stop_inliers`` (if positive) is met, both only from ``min_iterations`` on.
+
+    Returns (length used, stop code 0 none / 1 confidence / 2 consensus, index of the best in
+    the used part or -1, degenerate, pre-test rejected, fitted, verifier-rejected, evaluated).
+    """
+    b = cost.shape[0]
+    run_cost = best_cost
+    run_inl = best_inliers
+    bound = np.inf
+    if run_inl > 0:
+        w = min(run_inl / n, w_cap)
+        p_good = w**sample_size * (1.0 - alpha)
+        bound = 0.0 if p_good >= 1.0 else log_failure / math.log1p(-p_good)
+    best_idx = -1
+    deg = 0
+    pre = 0
+    ok = 0
+    rej = 0
+    ev = 0
+    for j in range(b):
+        st = status[j]
+        if st == STATUS_DEGENERATE:
+            deg += 1
+        elif st == STATUS_PRETEST:
+            pre += 1
+        else:
+            ok += 1
+        if rejected[j]:
+            rej += 1
+        ev += evaluated[j]
+        if cost[j] < run_cost:
+            run_cost = cost[j]
+            run_inl = inliers[j]
+            best_idx = j
+            w = min(run_inl / n, w_cap)
+            if w <= 0.0:
+                bound = np.inf
+            else:
+                p_good = w**sample_size * (1.0 - alpha)
+                bound = 0.0 if p_good >= 1.0 else log_failure / math.log1p(-p_good)
+        it = t0 + j + 1
+        if it >= min_iterations:
+            if stop_inliers > 0 and run_inl >= stop_inliers:
+                return j + 1, 2, best_idx, deg, pre, ok, rej, ev
+            if use_bound and run_inl >= need and it >= bound:
+                return j + 1, 1, best_idx, deg, pre, ok, rej, ev
+    return b, 0, best_idx, deg, pre, ok, rej, ev

@@ -253,6 +253,8 @@ def ransac(
     # LMedS counts as inliers everything within 2.5 robust sigmas, which for a wrong model is
     # nearly everything: its stopping rule assumes at most 50 % outliers, as LMedS itself does.
     w_cap = 0.5 if isinstance(scorer_obj, Lmeds) else 1.0
+    log_failure = math.log(1.0 - stop.confidence)
+    stop_inliers = -1 if stop.stop_inliers is None else stop.stop_inliers
 
     while t < stop.max_iterations:
         if deadline is not None and time.perf_counter() >= deadline:
@@ -278,40 +280,22 @@ def ransac(
             cost, inl, evaluated, rejected, aux = _score_numpy(problem, data_eval, params, status, vkind, sprt, tdd_idx)
 
         # Sequential semantics inside the batch: follow the running best and cut the batch
-        # where a stopping rule fires.
-        prev = np.minimum.accumulate(np.concatenate([[best_cost], cost]))[:-1]
-        improved = cost < prev
-        idx = np.maximum.accumulate(np.where(improved, np.arange(b), -1))
-        run_inl = np.where(idx >= 0, inl[np.maximum(idx, 0)], best_inl)
+        # where a stopping rule fires (compiled: one pass, no per-hypothesis Python).
         alpha = sprt.false_rejection if sprt is not None else 0.0
-        w = np.minimum(run_inl / n, w_cap)
-        with np.errstate(divide="ignore"):
-            p_good = np.minimum(w, 1.0) ** s * (1.0 - alpha)
-            bounds = np.where(p_good >= 1.0, 0.0,
-                              math.log(1.0 - stop.confidence) / np.log1p(-np.minimum(p_good, 1.0 - 1e-16)))
-        bounds = np.where(w <= 0, np.inf, bounds)
-        iters = t + np.arange(1, b + 1)
-        fire_bound = (iters >= bounds) & (iters >= stop.min_iterations) & (run_inl >= need) & (not own_bound)
-        fire_cons = np.zeros(b, dtype=bool)
-        if stop.stop_inliers is not None:
-            fire_cons = (run_inl >= stop.stop_inliers) & (iters >= stop.min_iterations)
-        fire = np.flatnonzero(fire_bound | fire_cons)
-        stop_now = False
-        if fire.size:
-            j = int(fire[0])
-            reason = StopReason.CONSENSUS if fire_cons[j] else StopReason.CONFIDENCE
-            b = j + 1
-            stop_now = True
-        st = status[:b]
-        counts["deg"] += int((st == K.STATUS_DEGENERATE).sum())
-        counts["pre"] += int((st == K.STATUS_PRETEST).sum())
-        counts["hyp"] += int((st == K.STATUS_OK).sum())
-        counts["rej"] += int(rejected[:b].sum())
-        counts["pts"] += int(evaluated[:b].sum())
+        b, code, h, n_deg, n_pre, n_ok, n_rej, n_ev = K.scan_batch(
+            cost, inl, status, rejected, evaluated, best_cost, best_inl, n, s, log_failure, alpha, w_cap, t,
+            stop.min_iterations, need, stop_inliers, not own_bound)
+        stop_now = code != 0
+        if stop_now:
+            reason = StopReason.CONFIDENCE if code == 1 else StopReason.CONSENSUS
+        counts["deg"] += n_deg
+        counts["pre"] += n_pre
+        counts["hyp"] += n_ok
+        counts["rej"] += n_rej
+        counts["pts"] += n_ev
         t += b
 
-        h = int(np.argmin(cost[:b]))
-        new_best = bool(cost[h] < best_cost)
+        new_best = h >= 0
         if new_best:
             best_cost, best_inl, best_aux = float(cost[h]), int(inl[h]), float(aux[h])
             best_params = params[h].copy()
