@@ -24,9 +24,9 @@ from .robust import (
     StoppingCriteria,
     UniformSampler,
     WeightedSampler,
-    ransac,
     sequential_ransac,
 )
+from .robust.estimator import run_prepared
 from .robust.models import validate_points
 
 __all__ = ["fit_plane", "fit_planes", "fit_line", "fit_sphere", "estimate_rigid_transform"]
@@ -95,7 +95,7 @@ def _options(
 
 def _fit(model: Model, points: Any, threshold: float | None, seed: Seed, **kw: Any) -> RansacResult:
     arr = model.prepare(points)
-    return ransac(arr, model, threshold, seed=seed, **_options(arr.shape[0], **kw))
+    return run_prepared(arr, model, threshold, seed=seed, **_options(arr.shape[0], **kw))
 
 
 def fit_plane(

@@ -584,3 +584,34 @@ def scan_batch(cost, inliers, status, rejected, evaluated, best_cost, best_inlie
             if use_bound and run_inl >= need and it >= bound:
                 return j + 1, 1, best_idx, deg, pre, ok, rej, ev
     return b, 0, best_idx, deg, pre, ok, rej, ev
+
+
+@njit(cache=True, parallel=True)
+def truncated_eval(kind, p, data, thr_sq):  # pragma: no cover - compiled
+    """Inlier count and MSAC cost of one model on all of ``data`` in one pass, no residual array.
+
+    Summed in a fixed number of chunks, in order, so the result does not depend on threads.
+    """
+    n = data.shape[0]
+    chunks = _REDUCTION_CHUNKS
+    cnt = np.zeros(chunks, dtype=np.int64)
+    acc = np.zeros(chunks)
+    step = (n + chunks - 1) // chunks
+    for c in prange(chunks):
+        lo = c * step
+        hi = min(n, lo + step)
+        k = 0
+        s = 0.0
+        for j in range(lo, hi):
+            v = residual_sq(kind, p, data, j)
+            if v <= thr_sq:
+                k += 1
+                s += v
+            else:
+                s += thr_sq
+        cnt[c] = k
+        acc[c] = s
+    total = 0.0
+    for c in range(chunks):
+        total += acc[c]
+    return cnt.sum(), total

@@ -29,7 +29,7 @@ from .scoring import SCORERS, Lmeds, Mlesac, Scorer
 from .stopping import StoppingCriteria, StopReason, iteration_bound
 from .verification import VERIFIERS, Sprt, SprtState, Tdd, Verifier
 
-__all__ = ["ransac", "as_generator"]
+__all__ = ["ransac", "run_prepared", "as_generator"]
 
 log = logging.getLogger(__name__)
 
@@ -112,25 +112,40 @@ class _Problem:
     def residuals(self, params: FloatArray) -> FloatArray:
         return np.sqrt(self.r2(params))
 
-    def cost_of(self, r2: FloatArray) -> tuple[float, int, NDArray[np.bool_], float]:
+    def cost_of(self, r2: FloatArray) -> Evaluation:
+        """(cost, inlier count, aux) of squared residuals under the scorer."""
         sid = self.scorer.kernel_id
         if sid == K.SCORE_LMEDS:
             med, cnt = K.lmeds_cost(r2, self.model.sample_size)
-            n = r2.shape[0]
-            sigma = 1.4826 * (1.0 + 5.0 / max(n - self.model.sample_size, 1)) * math.sqrt(med)
-            mask = r2 <= (2.5 * sigma) ** 2
-            return float(med), int(cnt), mask, 0.0
+            return float(med), int(cnt), 0.0
         cnt, msac = K.truncated_sums(r2, self.thr_sq)
-        mask = r2 <= self.thr_sq
         if sid == K.SCORE_RANSAC:
-            return -float(cnt), int(cnt), mask, 0.0
+            return -float(cnt), int(cnt), 0.0
         if sid == K.SCORE_MSAC:
-            return float(msac), int(cnt), mask, 0.0
+            return float(msac), int(cnt), 0.0
         nll, gamma = K.mixture_nll(r2, self.sigma_sq, self.dof, self.nu)
-        return float(nll), int(cnt), mask, float(gamma)
+        return float(nll), int(cnt), float(gamma)
 
     def evaluate(self, params: FloatArray) -> Evaluation:
+        sid = self.scorer.kernel_id
+        if self.model.kind is not None and sid in (K.SCORE_RANSAC, K.SCORE_MSAC):
+            cnt, msac = K.truncated_eval(self.model.kind, np.ascontiguousarray(params, dtype=np.float64),
+                                         self.data, self.thr_sq)
+            return (-float(cnt) if sid == K.SCORE_RANSAC else float(msac)), int(cnt), 0.0
         return self.cost_of(self.r2(params))
+
+    def lmeds_cut(self, median_r2: float) -> float:
+        """LMedS's inlier bound: 2.5 robust standard deviations from the median residual."""
+        n = self.data.shape[0]
+        sigma = 1.4826 * (1.0 + 5.0 / max(n - self.model.sample_size, 1)) * math.sqrt(max(median_r2, 0.0))
+        return max(2.5 * sigma, 1e-300)
+
+    def inlier_bound(self, ev: Evaluation) -> float:
+        """The residual bound of an inlier for a model evaluated as ``ev``."""
+        return self.lmeds_cut(ev[0]) if self.scorer.kernel_id == K.SCORE_LMEDS else self.threshold
+
+    def inlier_mask(self, params: FloatArray, bound: float) -> NDArray[np.bool_]:
+        return self.r2(params) <= bound * bound
 
     def refit(self, rows: FloatArray, weights: FloatArray | None) -> FloatArray | None:
         return self.model.refit(np.ascontiguousarray(rows), weights)
@@ -160,7 +175,7 @@ def _score_numpy(problem: _Problem, data_eval: FloatArray, params: FloatArray, s
                 j = int(over[0])
                 evaluated[h], rejected[h], inl[h] = j + 1, True, int(is_in[: j + 1].sum())
                 continue
-        c, i, _, a = problem.cost_of(r2)
+        c, i, a = problem.cost_of(r2)
         cost[h], inl[h], evaluated[h], aux[h] = c, i, n, a
     return cost, inl, evaluated, rejected, aux
 
@@ -189,6 +204,26 @@ def ransac(
     on its inliers (kept only if the scorer prefers it). Raises :class:`NoConsensusError` if no
     hypothesis reaches ``min_inliers`` (default: sample size + 1) inliers.
     """
+    return run_prepared(model.prepare(data), model, threshold, scorer=scorer, sampler=sampler, verifier=verifier,
+                        local_optimizer=local_optimizer, stopping=stopping, final_refit=final_refit,
+                        min_inliers=min_inliers, seed=seed)
+
+
+def run_prepared(
+    arr: FloatArray,
+    model: Model,
+    threshold: float | None,
+    *,
+    scorer: str | Scorer = "msac",
+    sampler: Sampler | None = None,
+    verifier: str | Verifier | None = None,
+    local_optimizer: LocalOptimizer | bool = True,
+    stopping: StoppingCriteria | None = None,
+    final_refit: bool = True,
+    min_inliers: int | None = None,
+    seed: int | np.random.Generator | None = None,
+) -> RansacResult:
+    """:func:`ransac` on data already validated by ``model.prepare`` (no second copy or check)."""
     t_start = time.perf_counter()
     rng = as_generator(seed)
     scorer_obj: Scorer = _resolve(scorer, SCORERS, "scorer")
@@ -208,7 +243,6 @@ def ransac(
     else:
         lo = local_optimizer
 
-    arr = model.prepare(data)
     n = arr.shape[0]
     s = model.sample_size
     need = s + 1 if min_inliers is None else int(min_inliers)
@@ -238,7 +272,6 @@ def ransac(
     best_params: FloatArray | None = None
     best_inl = 0
     best_aux = 0.0
-    best_mask: NDArray[np.bool_] | None = None
     best_sample = np.empty(0, dtype=np.int64)
     counts = {"hyp": 0, "deg": 0, "pre": 0, "rej": 0, "pts": 0, "lo": 0}
     t = 0
@@ -300,7 +333,6 @@ def ransac(
             best_cost, best_inl, best_aux = float(cost[h]), int(inl[h]), float(aux[h])
             best_params = params[h].copy()
             best_sample = samples[h].copy()
-            best_mask = None
         if sprt is not None:
             rj = rejected[:b]
             sprt.update(best_inl / n, int(inl[:b][rj].sum()), int(evaluated[:b][rj].sum()),
@@ -308,14 +340,13 @@ def ransac(
         if new_best and lo is not None and best_params is not None:
             ev = problem.evaluate(best_params)
             counts["lo"] += 1
-            out = lo.run(best_params, ev, arr, thr if math.isfinite(thr) else _lmeds_threshold(ev, problem),
-                         s, problem.refit, problem.evaluate, problem.residuals, rng)
+            out = lo.run(best_params, ev, arr, problem.inlier_bound(ev), s, problem.refit, problem.evaluate,
+                         problem.residuals, rng)
             if out is not None and out[1][0] < best_cost:
-                best_params, (best_cost, best_inl, best_mask, best_aux) = out[0], out[1]
-            else:
-                best_mask = ev[2]
-        if new_best:
-            mask = best_mask if best_mask is not None else problem.evaluate(best_params)[2]
+                best_params, (best_cost, best_inl, best_aux) = out[0], out[1]
+        if new_best and own_bound and best_params is not None:
+            ev = problem.evaluate(best_params)
+            mask = problem.inlier_mask(best_params, problem.inlier_bound(ev))
             sampler_bound = run.stopping_bound(mask, stop.confidence)
         if stop_now:
             break
@@ -340,25 +371,26 @@ def ransac(
         )
         raise NoConsensusError(msg)
     ev = problem.evaluate(best_params)
-    best_cost, best_inl, best_mask, best_aux = ev
+    best_cost, best_inl, best_aux = ev
+    bound = problem.inlier_bound(ev)
+    best_mask = problem.inlier_mask(best_params, bound)
     if final_refit and best_inl > s:
         p = problem.refit(arr[best_mask], None)
         if p is not None and np.isfinite(p).all():
             if isinstance(scorer_obj, Lmeds):
                 # Rousseeuw's reweighted least squares: the LMedS fit fixes the robust scale,
                 # least squares on the points within 2.5 sigma gives the model.
-                cut_sq = _lmeds_threshold(ev, problem) ** 2
                 r2 = problem.r2(p)
-                best_params, best_mask = p, r2 <= cut_sq
+                best_params, best_mask = p, r2 <= bound * bound
                 best_cost, best_inl = float(np.median(r2)), int(best_mask.sum())
             else:
                 ev2 = problem.evaluate(p)
                 if ev2[0] <= best_cost:
-                    best_params, (best_cost, best_inl, best_mask, best_aux) = p, ev2
+                    best_params, (best_cost, best_inl, best_aux) = p, ev2
+                    best_mask = problem.inlier_mask(p, bound)
     if best_inl < need:
         msg = f"no consensus: the best of {counts['hyp']} hypotheses has {best_inl} inliers, need {need}"
         raise NoConsensusError(msg)
-    assert best_mask is not None
     ratio = best_aux if isinstance(scorer_obj, Mlesac) else best_inl / n
     return RansacResult(
         model=model.decode(best_params),
@@ -381,10 +413,3 @@ def ransac(
         sampler=type(sampler_obj).__name__,
         verifier="none" if verifier_obj is None else type(verifier_obj).__name__.lower(),
     )
-
-
-def _lmeds_threshold(ev: Evaluation, problem: _Problem) -> float:
-    """LMedS's robust inlier bound (2.5 sigma from the median), for local optimisation."""
-    n = problem.data.shape[0]
-    sigma = 1.4826 * (1.0 + 5.0 / max(n - problem.model.sample_size, 1)) * math.sqrt(max(ev[0], 0.0))
-    return max(2.5 * sigma, 1e-300)

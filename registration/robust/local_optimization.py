@@ -21,8 +21,8 @@ from .sampling import floyd_samples
 __all__ = ["LocalOptimizer", "LoRansac", "Evaluation"]
 
 FloatArray = NDArray[np.float64]
-# cost, inlier count, inlier mask, aux (MLESAC's gamma)
-Evaluation = tuple[float, int, NDArray[np.bool_], float]
+# cost (lower is better), inlier count, aux (MLESAC's inlier ratio)
+Evaluation = tuple[float, int, float]
 
 
 class LocalOptimizer(Protocol):
@@ -58,7 +58,7 @@ class LoRansac(Settings):
             if ev[0] < best[0]:
                 best_p, best, improved = p, ev, True
 
-        inl = np.flatnonzero(current[2])
+        inl = np.flatnonzero(residuals(params) <= threshold)
         if inl.size <= sample_size:
             return None
         consider(refit(data[inl], None))
