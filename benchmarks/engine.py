@@ -22,10 +22,19 @@ Everything runs in one process and every peer sees the same data:
    counts (neither peer reports it).
 
 ``warmup()`` is called first and its time (numba compile or cache load) reported on its own;
-each peer also gets one untimed-for-the-tables call on a tiny problem. Timings are wall-clock
+each peer also gets one warm-up call on a tiny problem (reported, never in the tables). Timings
+are wall-clock
 ``time.perf_counter()`` around the fitting call only: building Open3D point clouds and
 correspondence vectors from the numpy arrays happens outside the timed region. No result is
-hard-coded; every number in the report comes from the run.
+hard-coded; every number in the report comes from the run. The header records the machine,
+the library versions, how much CPU other processes took during the run (with a warning when
+they competed for it) and the exact command.
+
+Options: ``--out FILE`` (markdown; stdout by default), ``--repeats K`` (plane repeats, 3),
+``--seeds S`` (rigid seeds, 10), ``--quick``, ``--skip-sklearn``, ``--sklearn-max-trials``
+(10,000), ``--sklearn-repeats`` (1 at full size), ``--plane-points N`` (override the headline
+size, e.g. for a tiny smoke test of the full-size code path), ``--plane-threshold``,
+``--rigid-threshold``; see ``--help``.
 """
 
 from __future__ import annotations
@@ -59,11 +68,15 @@ from sklearn.linear_model import LinearRegression, RANSACRegressor
 import registration
 from registration import estimate_rigid_transform, fit_plane, synthetic
 from registration.errors import ScanregError
-from registration.ransac import warmup
+
+from registration.robust import warmup
 
 FloatArray = NDArray[np.float64]
 T = TypeVar("T")
 REPO_ROOT = Path(__file__).resolve().parent.parent
+# Environment variables that change how the engines run; shown in the report when set.
+RELEVANT_ENV = ("OMP_NUM_THREADS", "OMP_WAIT_POLICY", "NUMBA_NUM_THREADS", "NUMBA_THREADING_LAYER",
+                "NUMBA_CACHE_DIR", "NUMBA_DISABLE_JIT")
 O3DReg = o3d.pipelines.registration
 
 # Goals the report checks against.
@@ -115,23 +128,28 @@ class Config:
 
 
 def parse_args(argv: Sequence[str] | None = None) -> tuple[argparse.Namespace, Config]:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", type=Path, default=None, help="write the markdown report here (default: stdout)")
-    p.add_argument("--repeats", type=int, default=3, help="repeats per plane configuration (median reported)")
-    p.add_argument("--seeds", type=int, default=10, help="seeds for the rigid-transform benchmarks")
+    p.add_argument("--repeats", type=int, default=3,
+                   help="repeats per plane configuration, median reported (default 3)")
+    p.add_argument("--seeds", type=int, default=10,
+                   help="seeds for the rigid-transform benchmarks (default 10)")
     p.add_argument("--quick", action="store_true",
                    help="reduced sizes for a fast check (200k-point headline plane, scaling up to 200k)")
-    p.add_argument("--skip-sklearn", action="store_true", help="leave scikit-learn out of the plane benchmark")
+    p.add_argument("--skip-sklearn", action="store_true",
+                   help="leave scikit-learn out of the plane benchmark")
     p.add_argument("--sklearn-max-trials", type=int, default=10_000,
-                   help="scikit-learn max_trials (its stop_probability usually stops it far earlier)")
+                   help="scikit-learn max_trials (default 10,000; its stop_probability usually stops it "
+                        "far earlier)")
     p.add_argument("--sklearn-repeats", type=int, default=None,
                    help="scikit-learn repeats (default: 1 at full size, where one run takes about a minute; "
                         "--repeats with --quick)")
     p.add_argument("--plane-points", type=int, default=None,
                    help="override the headline plane size (default 1,200,000; 200,000 with --quick)")
-    p.add_argument("--plane-threshold", type=float, default=0.03, help="plane inlier distance (m)")
-    p.add_argument("--rigid-threshold", type=float, default=0.04, help="rigid inlier distance (m)")
+    p.add_argument("--plane-threshold", type=float, default=0.03,
+                   help="plane inlier distance in m (default 0.03)")
+    p.add_argument("--rigid-threshold", type=float, default=0.04,
+                   help="rigid inlier distance in m (default 0.04)")
     a = p.parse_args(argv)
     for name in ("repeats", "seeds", "sklearn_max_trials"):
         if getattr(a, name) < 1:
@@ -189,7 +207,7 @@ def fmt_time(s: float) -> str:
     if not math.isfinite(s):
         return "n/a"
     if s < 1e-3:
-        return f"{s * 1e6:.0f} µs"
+        return f"{s * 1e6:.3g} µs"
     if s < 1.0:
         return f"{s * 1e3:.3g} ms"
     return f"{s:.3g} s"
@@ -200,9 +218,12 @@ def fmt_ratio(x: float) -> str:
 
 
 def fmt_num(x: float, digits: int = 3) -> str:
-    if not math.isfinite(x):
-        return "fail" if x > 0 else "n/a"
-    return f"{x:.{digits}g}" if abs(x) < 1e-3 and x != 0 else f"{x:.{digits}f}"
+    """``digits`` significant digits; ``fail`` for an infinite error, ``n/a`` for NaN."""
+    if math.isnan(x):
+        return "n/a"
+    if math.isinf(x):
+        return "fail"
+    return f"{x:.{digits}g}"
 
 
 def fmt_int(x: float | None) -> str:
@@ -242,7 +263,8 @@ def pose_errors(t_est: FloatArray, t_true: FloatArray) -> tuple[float, float]:
         return 180.0, math.inf
     r = t_est[:3, :3] @ t_true[:3, :3].T
     c = (float(np.trace(r)) - 1.0) / 2.0
-    return math.degrees(math.acos(max(-1.0, min(1.0, c)))), float(np.linalg.norm(t_est[:3, 3] - t_true[:3, 3]))
+    rot = math.degrees(math.acos(max(-1.0, min(1.0, c))))
+    return rot, float(np.linalg.norm(t_est[:3, 3] - t_true[:3, 3]))
 
 
 def ransac_bound(inlier_ratio: float, sample_size: int, confidence: float) -> float:
@@ -313,7 +335,8 @@ def reproduce_command() -> str:
         except ValueError:
             return str(path)
 
-    return shlex.join([rel(sys.executable), rel(sys.argv[0]), *sys.argv[1:]])
+    env = [f"{k}={shlex.quote(os.environ[k])}" for k in RELEVANT_ENV if k in os.environ]
+    return " ".join([*env, shlex.join([rel(sys.executable), rel(sys.argv[0]), *sys.argv[1:]])])
 
 
 @dataclass(frozen=True)
@@ -357,7 +380,7 @@ def machine_header(cfg: Config, started: dt.datetime, start: CpuSnapshot, end: C
         layer = numba.threading_layer()
     except ValueError:
         layer = "not initialised"
-    omp = os.environ.get("OMP_NUM_THREADS", "unset")
+    env = ", ".join(f"{k}={os.environ[k]}" for k in RELEVANT_ENV if k in os.environ) or "none set"
     load_start, load_end = start.load, end.load
     other = interference(start, end)
     wall = end.wall - start.wall
@@ -369,13 +392,13 @@ def machine_header(cfg: Config, started: dt.datetime, start: CpuSnapshot, end: C
         f"- CPU: {_cpu_model()}; {os.cpu_count()} logical CPUs"
         + (f", {phys} physical cores" if phys else "") + f", {usable} usable by this process",
         f"- Memory: {mem:.1f} GiB" if mem is not None else "- Memory: unknown",
-        f"- Load average (1/5/15 min) at start: {load_start[0]:.2f} / {load_start[1]:.2f} / {load_start[2]:.2f}; "
-        f"at end: {load_end[0]:.2f} / {load_end[1]:.2f} / {load_end[2]:.2f}",
+        "- Load average (1/5/15 min) at start: " + " / ".join(f"{x:.2f}" for x in load_start)
+        + "; at end: " + " / ".join(f"{x:.2f}" for x in load_end),
         f"- OS: {platform.platform()}",
         f"- Python {platform.python_version()}, numpy {np.__version__}, scipy {scipy.__version__}, "
         f"numba {numba.__version__} (threading layer {layer}, {numba.get_num_threads()} threads), "
         f"open3d {o3d.__version__}, scikit-learn {sklearn.__version__}, scanreg {registration.__version__}",
-        f"- OMP_NUM_THREADS: {omp}",
+        f"- Threading/JIT environment variables: {env}",
         f"- scanreg revision: {_git_revision()}",
         f"- Mode: {'quick (reduced sizes)' if cfg.quick else 'full size'}",
         (f"- Other processes used {other:.1f} CPU-s during the {wall:.0f} s run "
@@ -438,7 +461,8 @@ def render_warmup(w: Warmup) -> list[str]:
     rows = [
         ["scanreg `warmup()` (numba compile, or load from numba's on-disk cache)", fmt_time(w.scanreg)],
         ["Open3D `segment_plane`, first call on 2,000 points", fmt_time(w.open3d_plane)],
-        ["Open3D `registration_ransac_based_on_correspondence`, first call on 200 pairs", fmt_time(w.open3d_rigid)],
+        ["Open3D `registration_ransac_based_on_correspondence`, first call on 200 pairs",
+         fmt_time(w.open3d_rigid)],
     ]
     if w.sklearn is not None:
         rows.append(["scikit-learn `RANSACRegressor`, first call on 2,000 points", fmt_time(w.sklearn)])
@@ -602,7 +626,7 @@ def render_plane(cfg: Config, b: PlaneBench) -> list[str]:
     for r in b.rows:
         rows.append([
             r.method, str(r.runs), fmt_time(r.seconds), fmt_ratio(r.seconds / base.seconds),
-            fmt_num(r.angle_deg, 4), fmt_int(r.reported_inliers), fmt_int(r.recount),
+            fmt_num(r.angle_deg), fmt_int(r.reported_inliers), fmt_int(r.recount),
             fmt_int(r.iterations), r.note or "",
         ])
     lines = [
@@ -654,11 +678,11 @@ def plane_verdict(b: PlaneBench) -> str:
     acc = (scan.angle_deg <= o3d_row.angle_deg + ANGLE_TOLERANCE_DEG
            and scan.recount >= RECOUNT_FRACTION * o3d_row.recount)
     met = ratio >= PLANE_SPEEDUP_GOAL and acc
-    acc_txt = (f"normal error {scan.angle_deg:.4f}° vs {o3d_row.angle_deg:.4f}°, "
+    acc_txt = (f"normal error {fmt_num(scan.angle_deg)}° vs {fmt_num(o3d_row.angle_deg)}°, "
                f"{fmt_int(scan.recount)} vs {fmt_int(o3d_row.recount)} points within the threshold")
     s = (f"**Goal {'met' if met else 'not met'}** (≥{PLANE_SPEEDUP_GOAL:g}× faster than Open3D at equal "
-         f"accuracy, i.e. normal error at most {ANGLE_TOLERANCE_DEG}° worse and ≥{RECOUNT_FRACTION:.1%} of "
-         f"its recount): scanreg is {fmt_ratio(ratio)} faster, {acc_txt}"
+         f"accuracy, i.e. normal error at most {ANGLE_TOLERANCE_DEG}° worse and "
+         f"≥{RECOUNT_FRACTION:.1%} of its recount): scanreg is {fmt_ratio(ratio)} faster, {acc_txt}"
          f"{'' if acc else ' (accuracy criterion not met)'}.")
     if len(b.rows) > 2:
         sk = b.rows[2]
@@ -708,17 +732,20 @@ def _o3d_rigid_call(src: o3d.geometry.PointCloud, tgt: o3d.geometry.PointCloud,
 
 def scanreg_rigid(syn: synthetic.Synthetic, cfg: Config, seed: int) -> RigidFit:
     src, tgt = syn.data[:, :3], syn.data[:, 3:6]
-    r, s = timed_or_error(lambda: estimate_rigid_transform(src, tgt, cfg.rigid_threshold, confidence=cfg.confidence,
-                                                           max_iterations=cfg.max_iterations,
-                                                           edge_length_ratio=cfg.edge_ratio, seed=seed),
-                          (ScanregError,))
+    r, s = timed_or_error(
+        lambda: estimate_rigid_transform(src, tgt, cfg.rigid_threshold, confidence=cfg.confidence,
+                                         max_iterations=cfg.max_iterations,
+                                         edge_length_ratio=cfg.edge_ratio, seed=seed),
+        (ScanregError,),
+    )
     if isinstance(r, Exception):
         return RigidFit(s, 180.0, math.inf, 0, None, f"raised {type(r).__name__}")
     rot, trans = pose_errors(np.asarray(r.transformation), np.asarray(syn.model))
     return RigidFit(s, rot, trans, r.num_inliers, r.num_iterations, r.stop_reason.value)
 
 
-def open3d_rigid(syn: synthetic.Synthetic, cfg: Config, seed: int, max_iteration: int | None = None) -> RigidFit:
+def open3d_rigid(syn: synthetic.Synthetic, cfg: Config, seed: int,
+                 max_iteration: int | None = None) -> RigidFit:
     src, tgt, corr = _o3d_correspondence_inputs(syn.data)
     o3d.utility.random.seed(seed)
     its = cfg.max_iterations if max_iteration is None else max_iteration
@@ -762,7 +789,8 @@ def bench_rigid(cfg: Config) -> RigidBench:
 
 def _rigid_stats(fits: Sequence[RigidFit]) -> tuple[int, float, float, float, float | None]:
     its = [float(f.iterations) for f in fits if f.iterations is not None]
-    return (sum(f.success for f in fits), median([f.seconds for f in fits]), median([f.rot_deg for f in fits]),
+    return (sum(f.success for f in fits), median([f.seconds for f in fits]),
+            median([f.rot_deg for f in fits]),
             median([f.trans_m for f in fits]), median(its) if its else None)
 
 
@@ -772,18 +800,18 @@ def render_rigid(cfg: Config, b: RigidBench) -> list[str]:
     o_succ, o_t, o_rot, o_tr, _ = _rigid_stats(b.open3d)
     rows = [
         ["scanreg `estimate_rigid_transform`", f"{s_succ}/{n}", fmt_time(s_t), "1.00×",
-         fmt_num(s_rot, 4), fmt_num(s_tr * 100, 3), fmt_int(s_it)],
+         fmt_num(s_rot), fmt_num(s_tr * 100), fmt_int(s_it)],
         ["Open3D `registration_ransac_based_on_correspondence`", f"{o_succ}/{n}", fmt_time(o_t),
-         fmt_ratio(o_t / s_t), fmt_num(o_rot, 4), fmt_num(o_tr * 100, 3),
+         fmt_ratio(o_t / s_t), fmt_num(o_rot), fmt_num(o_tr * 100),
          f"≈{fmt_int(max(0.0, (o_t - b.o3d_intercept) / b.o3d_per_iteration))} (estimated)"],
     ]
     per_seed = []
     for seed, k, sf, of in zip(b.seeds, b.true_inliers, b.scanreg, b.open3d, strict=True):
         per_seed.append([
             str(seed), str(k),
-            fmt_time(sf.seconds), fmt_num(sf.rot_deg, 3), fmt_num(sf.trans_m * 100, 3), str(sf.inliers),
+            fmt_time(sf.seconds), fmt_num(sf.rot_deg), fmt_num(sf.trans_m * 100), str(sf.inliers),
             fmt_int(sf.iterations), "yes" if sf.success else "**no**",
-            fmt_time(of.seconds), fmt_num(of.rot_deg, 3), fmt_num(of.trans_m * 100, 3), str(of.inliers),
+            fmt_time(of.seconds), fmt_num(of.rot_deg), fmt_num(of.trans_m * 100), str(of.inliers),
             "yes" if of.success else "**no**",
         ])
     ratio = o_t / s_t
@@ -811,7 +839,8 @@ def render_rigid(cfg: Config, b: RigidBench) -> list[str]:
         "",
         "<details><summary>Per seed</summary>",
         "",
-        *table(["Seed", "True inliers", "scanreg time", "rot (°)", "trans (cm)", "inliers", "iterations", "ok",
+        *table(["Seed", "True inliers", "scanreg time", "rot (°)", "trans (cm)", "inliers", "iterations",
+                "ok",
                 "Open3D time", "rot (°)", "trans (cm)", "inliers", "ok"], per_seed),
         "",
         "</details>",
@@ -856,7 +885,7 @@ def scaling_plane_case(cfg: Config, n: int, outliers: float) -> ScalingRow:
         errs.append(normal_error_deg(unit_plane(res.model), truth))
         reasons.append(res.stop_reason.value)
         pts_per_hyp.append(res.num_points_evaluated / max(res.num_hypotheses, 1))
-    return ScalingRow(cfg.repeats, median(secs), median(its), fmt_num(median(errs), 4),
+    return ScalingRow(cfg.repeats, median(secs), median(its), fmt_num(median(errs)),
                       _stop_summary(reasons), median(pts_per_hyp))
 
 
@@ -867,7 +896,8 @@ def scaling_rigid_case(cfg: Config, outliers: float) -> ScalingRow:
         fits.append(scanreg_rigid(syn, cfg, seed=s))
     its = [float(f.iterations) for f in fits if f.iterations is not None]
     return ScalingRow(len(fits), median([f.seconds for f in fits]), median(its),
-                      f"{sum(f.success for f in fits)}/{len(fits)}", _stop_summary([f.stop_reason for f in fits]),
+                      f"{sum(f.success for f in fits)}/{len(fits)}",
+                      _stop_summary([f.stop_reason for f in fits]),
                       math.nan)
 
 
@@ -899,13 +929,12 @@ def _bound_note(bound: float, cap: int) -> str:
 
 
 def _scaling_sentence(rows: Sequence[ScalingRow], what: str) -> str:
-    capped = sum(r.stop_reasons.count("max_iterations") > 0 for r in rows)
-    errors = sum("raised" in r.stop_reasons for r in rows)
+    troubled = sum("max_iterations" in r.stop_reasons or "raised" in r.stop_reasons for r in rows)
     first, last = rows[0].seconds, rows[-1].seconds
     s = (f"No goal is set for this table; scanreg's median time goes from {fmt_time(first)} to "
          f"{fmt_time(last)} ({fmt_ratio(last / first)}) across {what}")
-    if capped or errors:
-        s += f", and {capped + errors} of {len(rows)} rows include runs that hit the iteration cap or failed."
+    if troubled:
+        s += f", and {troubled} of {len(rows)} rows include runs that hit the iteration cap or raised."
     else:
         s += ", and every run stopped on the confidence bound."
     return s
@@ -931,7 +960,8 @@ def render_scaling(cfg: Config, b: ScalingBench) -> list[str]:
          r.stop_reasons]
         for w, r in b.rigid_by_ratio
     ]
-    plane_hdr = ["Median time", "Median iterations", "Bound at true inlier ratio", "Points read per hypothesis",
+    plane_hdr = ["Median time", "Median iterations", "Bound at true inlier ratio",
+                 "Points read per hypothesis",
                  "Median normal error (°)", "Stop reasons"]
     return [
         "## Scaling (scanreg alone)",
@@ -962,7 +992,7 @@ def render_scaling(cfg: Config, b: ScalingBench) -> list[str]:
         "",
         _scaling_sentence([r for _, r in b.rigid_by_ratio],
                           f"{b.rigid_by_ratio[0][0]:.0%} to {b.rigid_by_ratio[-1][0]:.0%} outliers")
-        + " (iteration counts include samples rejected by the edge-length pre-test).",
+        + " Iteration counts include samples rejected by the edge-length pre-test.",
     ]
 
 
@@ -991,8 +1021,9 @@ def render_iterations(cfg: Config, plane: PlaneBench, rigid: RigidBench) -> list
     ]
     if len(plane.rows) > 2:
         sk = plane.rows[2]
-        rows.append(["scikit-learn `RANSACRegressor` (reported `n_trials_`)", "–", "–", fmt_time(sk.seconds),
-                     fmt_int(sk.iterations), fmt_int(ransac_bound(sk.reported_inliers / plane.n, 3, cfg.confidence)),
+        sk_bound = ransac_bound(sk.reported_inliers / plane.n, 3, cfg.confidence)
+        rows.append(["scikit-learn `RANSACRegressor` (reported `n_trials_`)", "–", "–",
+                     fmt_time(sk.seconds), fmt_int(sk.iterations), fmt_int(sk_bound),
                      fmt_int(scan_plane_row.iterations)])
     return [
         "## How many iterations the peers run",
