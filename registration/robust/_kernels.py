@@ -469,34 +469,6 @@ def residuals_sq_all(kind, p, data, out):  # pragma: no cover - compiled
         out[j] = residual_sq(kind, p, data, j)
 
 
-@njit(cache=True, parallel=True)
-def truncated_sums(r2, thr_sq):  # pragma: no cover - compiled
-    """Inlier count and MSAC cost of squared residuals, summed in fixed chunks (deterministic)."""
-    n = r2.shape[0]
-    chunks = _REDUCTION_CHUNKS
-    cnt = np.zeros(chunks, dtype=np.int64)
-    acc = np.zeros(chunks)
-    step = (n + chunks - 1) // chunks
-    for c in prange(chunks):
-        lo = c * step
-        hi = min(n, lo + step)
-        k = 0
-        s = 0.0
-        for j in range(lo, hi):
-            v = r2[j]
-            if v <= thr_sq:
-                k += 1
-                s += v
-            else:
-                s += thr_sq
-        cnt[c] = k
-        acc[c] = s
-    total = 0.0
-    for c in range(chunks):
-        total += acc[c]
-    return cnt.sum(), total
-
-
 @njit(cache=True)
 def mixture_nll(r2, sigma_sq, dof, nu):  # pragma: no cover - compiled
     """MLESAC cost and inlier ratio of squared residuals ``r2``."""

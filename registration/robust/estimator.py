@@ -118,7 +118,8 @@ class _Problem:
         if sid == K.SCORE_LMEDS:
             med, cnt = K.lmeds_cost(r2, self.model.sample_size)
             return float(med), int(cnt), 0.0
-        cnt, msac = K.truncated_sums(r2, self.thr_sq)
+        cnt = int(np.count_nonzero(r2 <= self.thr_sq))
+        msac = float(np.minimum(r2, self.thr_sq).sum())  # numpy's pairwise sum: thread-independent
         if sid == K.SCORE_RANSAC:
             return -float(cnt), int(cnt), 0.0
         if sid == K.SCORE_MSAC:
