@@ -209,6 +209,17 @@ def test_same_seed_same_result_whatever_the_threads(verifier: str | None) -> Non
     assert other[2] != runs[0][2]  # another seed draws other samples
 
 
+@pytest.mark.parametrize("verifier", [None, "sprt"])
+def test_parallel_and_serial_kernels_agree(verifier: str | None, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The engine picks serial or parallel kernels by the amount of work; the numbers match."""
+    s = synthetic.plane_points(20_000, 0.8, 0.01, seed=34)
+    runs = []
+    for min_work in (0, 1 << 62):  # everything parallel, then everything serial
+        monkeypatch.setattr(K, "PARALLEL_MIN_WORK", min_work)
+        runs.append(_signature(ransac(s.data, Plane(), 0.03, verifier=verifier, seed=5)))
+    assert runs[0] == runs[1]
+
+
 def test_generator_seed_is_used_as_given() -> None:
     s = synthetic.plane_points(2000, 0.5, 0.01, seed=32)
     a = fit_plane(s.data, 0.03, seed=np.random.default_rng(9))

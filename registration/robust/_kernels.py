@@ -7,6 +7,11 @@ built-in model; the branch on ``kind`` is taken once per point and predicted per
 Determinism: batch kernels run one hypothesis per thread (``prange`` over hypotheses), each
 hypothesis evaluated sequentially, so results do not depend on the number of threads.
 Whole-data reductions use a fixed number of chunks, summed in order, for the same reason.
+
+Threads: every parallel kernel has a ``*_serial`` twin computing the same numbers on the
+calling thread. The engine uses the parallel one only where a call has millions of residuals
+to compute: waking threads costs more than small work, and on a machine whose cores are busy
+an OpenMP barrier can wait a whole scheduler time slice for a descheduled thread.
 """
 
 from __future__ import annotations
@@ -42,6 +47,8 @@ STATUS_PRETEST = 2  # rejected by a cheap test before fitting (e.g. edge lengths
 # Sine of the smallest angle a minimal sample may span before it counts as degenerate.
 _DEGENERATE_SIN = 1e-7
 _REDUCTION_CHUNKS = 64
+# A kernel call goes parallel only with at least this many residuals to compute.
+PARALLEL_MIN_WORK = 1 << 21
 _EM_ITERATIONS = 8
 
 
@@ -345,11 +352,14 @@ def _fit_rigid3(data, s, m, edge_ratio, out):  # pragma: no cover - compiled
     return STATUS_OK
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def fit_minimal_batch(kind, data, samples, edge_ratio, params, status):  # pragma: no cover
-    """Fit one model per row of ``samples`` (B, s) into ``params`` (B, P); ``status`` (B,)."""
+    """Fit one model per row of ``samples`` (B, s) into ``params`` (B, P); ``status`` (B,).
+
+    Serial on purpose: a minimal fit costs tens of nanoseconds, less than waking threads.
+    """
     n = samples.shape[0]
-    for h in prange(n):
+    for h in range(n):
         s = samples[h]
         out = params[h]
         if kind == PLANE:
@@ -438,34 +448,55 @@ def _score_one(kind, p, data, thr_sq, scorer, sample_size, sigma_sq, dof, nu,
     return cost, inl, n, False, aux
 
 
+@njit(cache=True)
+def _score_into(h, kind, params, status, data, thr_sq, scorer, sample_size, sigma_sq, dof, nu,
+                verifier, log_a, log_in, log_out, tdd_idx, cost, inliers, evaluated, rejected, aux):  # pragma: no cover
+    if status[h] != STATUS_OK:
+        cost[h] = np.inf
+        inliers[h] = 0
+        evaluated[h] = 0
+        rejected[h] = False
+        aux[h] = 0.0
+        return
+    c, i, e, r, a = _score_one(kind, params[h], data, thr_sq, scorer, sample_size, sigma_sq,
+                               dof, nu, verifier, log_a, log_in, log_out, tdd_idx[h])
+    cost[h] = c
+    inliers[h] = i
+    evaluated[h] = e
+    rejected[h] = r
+    aux[h] = a
+
+
 @njit(cache=True, parallel=True)
 def score_batch(kind, params, status, data, thr_sq, scorer, sample_size, sigma_sq, dof, nu,
                 verifier, log_a, log_in, log_out, tdd_idx,
                 cost, inliers, evaluated, rejected, aux):  # pragma: no cover - compiled
-    """Verify and score every hypothesis with ``status == STATUS_OK``; others get cost inf."""
-    b = params.shape[0]
-    for h in prange(b):
-        if status[h] != STATUS_OK:
-            cost[h] = np.inf
-            inliers[h] = 0
-            evaluated[h] = 0
-            rejected[h] = False
-            aux[h] = 0.0
-            continue
-        c, i, e, r, a = _score_one(kind, params[h], data, thr_sq, scorer, sample_size, sigma_sq,
-                                   dof, nu, verifier, log_a, log_in, log_out, tdd_idx[h])
-        cost[h] = c
-        inliers[h] = i
-        evaluated[h] = e
-        rejected[h] = r
-        aux[h] = a
+    """Verify and score every hypothesis with ``status == STATUS_OK``; others get cost inf.
+    One hypothesis per thread; :func:`score_batch_serial` is the same on the calling thread."""
+    for h in prange(params.shape[0]):
+        _score_into(h, kind, params, status, data, thr_sq, scorer, sample_size, sigma_sq, dof, nu,
+                    verifier, log_a, log_in, log_out, tdd_idx, cost, inliers, evaluated, rejected, aux)
+
+
+@njit(cache=True)
+def score_batch_serial(kind, params, status, data, thr_sq, scorer, sample_size, sigma_sq, dof, nu,
+                       verifier, log_a, log_in, log_out, tdd_idx,
+                       cost, inliers, evaluated, rejected, aux):  # pragma: no cover - compiled
+    for h in range(params.shape[0]):
+        _score_into(h, kind, params, status, data, thr_sq, scorer, sample_size, sigma_sq, dof, nu,
+                    verifier, log_a, log_in, log_out, tdd_idx, cost, inliers, evaluated, rejected, aux)
 
 
 @njit(cache=True, parallel=True)
 def residuals_sq_all(kind, p, data, out):  # pragma: no cover - compiled
     """Squared residuals of every row of ``data`` under one model."""
-    n = data.shape[0]
-    for j in prange(n):
+    for j in prange(data.shape[0]):
+        out[j] = residual_sq(kind, p, data, j)
+
+
+@njit(cache=True)
+def residuals_sq_all_serial(kind, p, data, out):  # pragma: no cover - compiled
+    for j in range(data.shape[0]):
         out[j] = residual_sq(kind, p, data, j)
 
 
@@ -558,11 +589,26 @@ def scan_batch(cost, inliers, status, rejected, evaluated, best_cost, best_inlie
     return b, 0, best_idx, deg, pre, ok, rej, ev
 
 
+@njit(cache=True)
+def _truncated_chunk(kind, p, data, thr_sq, lo, hi):  # pragma: no cover - compiled
+    k = 0
+    s = 0.0
+    for j in range(lo, hi):
+        v = residual_sq(kind, p, data, j)
+        if v <= thr_sq:
+            k += 1
+            s += v
+        else:
+            s += thr_sq
+    return k, s
+
+
 @njit(cache=True, parallel=True)
 def truncated_eval(kind, p, data, thr_sq):  # pragma: no cover - compiled
     """Inlier count and MSAC cost of one model on all of ``data`` in one pass, no residual array.
 
-    Summed in a fixed number of chunks, in order, so the result does not depend on threads.
+    Summed in a fixed number of chunks, in order, so the result does not depend on threads
+    (:func:`truncated_eval_serial` gives the same numbers on the calling thread).
     """
     n = data.shape[0]
     chunks = _REDUCTION_CHUNKS
@@ -570,20 +616,22 @@ def truncated_eval(kind, p, data, thr_sq):  # pragma: no cover - compiled
     acc = np.zeros(chunks)
     step = (n + chunks - 1) // chunks
     for c in prange(chunks):
-        lo = c * step
-        hi = min(n, lo + step)
-        k = 0
-        s = 0.0
-        for j in range(lo, hi):
-            v = residual_sq(kind, p, data, j)
-            if v <= thr_sq:
-                k += 1
-                s += v
-            else:
-                s += thr_sq
-        cnt[c] = k
-        acc[c] = s
+        cnt[c], acc[c] = _truncated_chunk(kind, p, data, thr_sq, c * step, min(n, c * step + step))
     total = 0.0
     for c in range(chunks):
         total += acc[c]
     return cnt.sum(), total
+
+
+@njit(cache=True)
+def truncated_eval_serial(kind, p, data, thr_sq):  # pragma: no cover - compiled
+    n = data.shape[0]
+    chunks = _REDUCTION_CHUNKS
+    step = (n + chunks - 1) // chunks
+    cnt = 0
+    total = 0.0
+    for c in range(chunks):
+        k, a = _truncated_chunk(kind, p, data, thr_sq, c * step, min(n, c * step + step))
+        cnt += k
+        total += a
+    return cnt, total

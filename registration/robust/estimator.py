@@ -92,6 +92,7 @@ class _Problem:
         self.model, self.data, self.scorer = model, data, scorer
         self.threshold = threshold
         self.thr_sq = threshold * threshold
+        self.parallel = data.shape[0] >= K.PARALLEL_MIN_WORK // 8
         self.dof = model.residual_dof
         self.sigma_sq = 1.0
         self.nu = 1.0
@@ -104,7 +105,8 @@ class _Problem:
     def r2(self, params: FloatArray) -> FloatArray:
         if self.model.kind is not None:
             out = np.empty(self.data.shape[0])
-            K.residuals_sq_all(self.model.kind, np.ascontiguousarray(params, dtype=np.float64), self.data, out)
+            fn = K.residuals_sq_all if self.parallel else K.residuals_sq_all_serial
+            fn(self.model.kind, np.ascontiguousarray(params, dtype=np.float64), self.data, out)
             return out
         r = np.asarray(self.model.residuals(params, self.data), dtype=np.float64)
         return r * r
@@ -130,8 +132,8 @@ class _Problem:
     def evaluate(self, params: FloatArray) -> Evaluation:
         sid = self.scorer.kernel_id
         if self.model.kind is not None and sid in (K.SCORE_RANSAC, K.SCORE_MSAC):
-            cnt, msac = K.truncated_eval(self.model.kind, np.ascontiguousarray(params, dtype=np.float64),
-                                         self.data, self.thr_sq)
+            fn = K.truncated_eval if self.parallel else K.truncated_eval_serial
+            cnt, msac = fn(self.model.kind, np.ascontiguousarray(params, dtype=np.float64), self.data, self.thr_sq)
             return (-float(cnt) if sid == K.SCORE_RANSAC else float(msac)), int(cnt), 0.0
         return self.cost_of(self.r2(params))
 
@@ -289,6 +291,7 @@ def run_prepared(
     w_cap = 0.5 if isinstance(scorer_obj, Lmeds) else 1.0
     log_failure = math.log(1.0 - stop.confidence)
     stop_inliers = -1 if stop.stop_inliers is None else stop.stop_inliers
+    per_hypothesis = float(n)  # residuals a verified hypothesis reads, as last seen
 
     while t < stop.max_iterations:
         if deadline is not None and time.perf_counter() >= deadline:
@@ -307,9 +310,12 @@ def run_prepared(
             evaluated = np.empty(b, dtype=np.int64)
             rejected = np.empty(b, dtype=np.bool_)
             aux = np.empty(b)
-            K.score_batch(model.kind, params, status, data_eval, problem.thr_sq, scorer_obj.kernel_id, s,
-                          problem.sigma_sq, float(problem.dof), problem.nu, vkind, log_a, log_in, log_out,
-                          tdd_idx, cost, inl, evaluated, rejected, aux)
+            # parallel only for a batch expected to read millions of residuals (the last batch's
+            # reads per hypothesis predict this one's; the choice never changes the numbers)
+            score = K.score_batch if b * per_hypothesis >= K.PARALLEL_MIN_WORK else K.score_batch_serial
+            score(model.kind, params, status, data_eval, problem.thr_sq, scorer_obj.kernel_id, s,
+                  problem.sigma_sq, float(problem.dof), problem.nu, vkind, log_a, log_in, log_out,
+                  tdd_idx, cost, inl, evaluated, rejected, aux)
         else:
             cost, inl, evaluated, rejected, aux = _score_numpy(problem, data_eval, params, status, vkind, sprt, tdd_idx)
 
@@ -327,6 +333,8 @@ def run_prepared(
         counts["hyp"] += n_ok
         counts["rej"] += n_rej
         counts["pts"] += n_ev
+        if n_ok:
+            per_hypothesis = max(1.0, n_ev / n_ok)
         t += b
 
         new_best = h >= 0

@@ -142,7 +142,8 @@ class _KernelModel:
 
     def residuals(self, params: FloatArray, data: FloatArray) -> FloatArray:
         out = np.empty(data.shape[0])
-        K.residuals_sq_all(self.kind, np.ascontiguousarray(params, dtype=np.float64), data, out)
+        fn = K.residuals_sq_all if data.shape[0] * 8 >= K.PARALLEL_MIN_WORK else K.residuals_sq_all_serial
+        fn(self.kind, np.ascontiguousarray(params, dtype=np.float64), data, out)
         return np.sqrt(out)
 
 
