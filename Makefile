@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 	@$(MAKE) --no-print-directory system-deps
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[test,bench]'
+	$(PY) -m pip install -q -e '.[test,bench,las]'
 	@$(PY) -c "from registration.robust import warmup; print(f'engine kernels compiled in {warmup():.1f} s (once; cached on disk)')"
 	@touch $(STAMP)
 

@@ -1,25 +1,49 @@
-"""Reading point files: .npy, .ply, .pcd, KITTI .bin, .xyz/.txt/.pts. Bad files raise, never return empty.
+"""Reading and writing point files. Bad files raise, never return empty or partial clouds.
 
-Open3D returns an empty cloud for a file it cannot read; this module checks for that and
-raises :class:`InvalidInputError` instead.
+Read (:func:`read_points`): .npy, .ply, .pcd, KITTI .bin, .xyz/.txt/.pts, and .las/.laz when
+laspy is installed (an optional dependency: ``pip install laspy``, plus ``lazrs`` for .laz).
+Write (:func:`write_points`): .ply, .pcd and .npy, all float64, so that a written file reads
+back bit for bit.
+
+PLY (ascii, binary little and big endian) and PCD (ascii, binary, binary_compressed) are
+parsed here rather than by Open3D, because Open3D returns an empty or partial cloud for a bad
+file without raising. The header is checked against the body: a file with fewer points than
+its header declares, a binary body shorter (or longer) than the header implies, a PLY without
+a vertex element or without x/y/z properties all raise :class:`InvalidInputError`, with the
+path and the numbers involved.
+
+Every point the file holds is returned, in file order, in the file's own frame. Nothing is
+dropped silently: rows whose coordinates are NaN or infinite (e.g. the invalid pixels of an
+organised PCD) are kept; preprocessing drops them later. Coordinates stored as float32 come
+back as the same values in float64; ascii values are parsed directly to float64.
 """
 
 from __future__ import annotations
 
 import logging
+import struct
 import warnings
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from .errors import InvalidInputError
 
-__all__ = ["read_points", "POINT_SUFFIXES"]
+__all__ = ["read_points", "write_points", "POINT_SUFFIXES", "WRITE_SUFFIXES"]
 
 log = logging.getLogger(__name__)
 
-POINT_SUFFIXES = (".npy", ".ply", ".pcd", ".bin", ".xyz", ".txt", ".pts")
+POINT_SUFFIXES = (".npy", ".ply", ".pcd", ".bin", ".xyz", ".txt", ".pts", ".las", ".laz")
+"""Suffixes :func:`read_points` accepts (case-insensitive)."""
+
+WRITE_SUFFIXES = (".ply", ".pcd", ".npy")
+"""Suffixes :func:`write_points` accepts (case-insensitive)."""
+
+# ---------------------------------------------------------------------------------------------
+# text tables and numpy
 
 
 def _read_text(path: Path) -> NDArray[np.float64]:
@@ -61,29 +85,478 @@ def _read_kitti_bin(path: Path) -> NDArray[np.float64]:
     return raw[:, :3].astype(np.float64)
 
 
-def _read_open3d(path: Path) -> NDArray[np.float64]:
-    import open3d as o3d
+# ---------------------------------------------------------------------------------------------
+# shared by PLY and PCD
 
-    with path.open("rb") as fh:
-        head = fh.read(64)
-    if path.suffix.lower() == ".ply":
-        magic_ok = head.startswith(b"ply")
-    else:
-        magic_ok = head.lstrip().startswith((b"#", b"VERSION", b"FIELDS"))
-    if not magic_ok:
-        msg = f"{path}: not a {path.suffix.lower()[1:].upper()} file (header starts {head[:16]!r})"
+
+def _read_bytes(path: Path) -> bytes:
+    try:
+        return path.read_bytes()
+    except OSError as exc:
+        msg = f"{path}: cannot read ({exc.strerror})"
+        raise InvalidInputError(msg) from None
+
+
+def _split_header(path: Path, data: bytes, kind: str, last: str) -> tuple[list[str], int]:
+    """The header lines (up to and including the first line whose first word is ``last``) and the
+    byte offset where the body starts."""
+    lines: list[str] = []
+    pos = 0
+    while pos < len(data):
+        nl = data.find(b"\n", pos)
+        end = len(data) if nl < 0 else nl + 1
+        line = data[pos:end].decode("latin-1").strip()
+        lines.append(line)
+        pos = end
+        words = line.split()
+        if words and words[0].lower() == last.lower():
+            return lines, pos
+    msg = (f"{path}: no points could be read: the {kind} header has no {last} line "
+           f"(read {len(lines)} lines; file truncated or not a {kind} file)")
+    raise InvalidInputError(msg)
+
+
+def _data_lines(body: bytes) -> list[bytes]:
+    """The lines of an ascii body, trailing blank lines removed."""
+    lines = body.split(b"\n")
+    while lines and not lines[-1].strip():
+        lines.pop()
+    return lines
+
+
+def _parse_rows(path: Path, rows: list[bytes], first_line: int, ncols: int) -> NDArray[np.float64]:
+    """(len(rows), ncols) float64 from ascii rows; ``first_line`` is the file line of ``rows[0]``."""
+    for k, row in enumerate(rows):
+        if len(row.split()) != ncols:
+            msg = f"{path} line {first_line + k}: expected {ncols} values, got {len(row.split())}"
+            raise InvalidInputError(msg)
+    try:
+        flat = np.array(b" ".join(rows).split(), dtype=np.float64)
+    except ValueError:
+        for k, row in enumerate(rows):
+            for tok in row.split():
+                try:
+                    float(tok)
+                except ValueError:
+                    msg = f"{path} line {first_line + k}: not a number: {tok.decode('latin-1')!r}"
+                    raise InvalidInputError(msg) from None
+        raise  # pragma: no cover - numpy and float() disagree
+    return flat.reshape(len(rows), ncols)
+
+
+def _check_surplus(path: Path, data: bytes, end: int, declared: int, noun: str) -> None:
+    """A binary body must end where the header says; a longer one means the header lies."""
+    surplus = data[end:]
+    if surplus.strip(b" \t\r\n\x00"):
+        msg = (f"{path}: header declares {declared} {noun}, but {len(surplus)} more bytes follow them "
+               f"(the header's count is wrong or the file is not what it says)")
         raise InvalidInputError(msg)
-    cloud = o3d.io.read_point_cloud(str(path))
-    pts = np.asarray(cloud.points, dtype=np.float64)
-    if pts.shape[0] == 0:
-        msg = f"{path}: no points could be read (empty, truncated or not a point cloud)"
+
+
+# ---------------------------------------------------------------------------------------------
+# PLY
+
+_PLY_TYPES = {
+    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
+    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
+    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+}
+_PLY_FORMATS = {"ascii": "", "binary_little_endian": "<", "binary_big_endian": ">"}
+
+
+@dataclass
+class _PlyProperty:
+    name: str
+    dtype: str  # numpy type code of the value (list items for a list)
+    count_dtype: str | None = None  # numpy type code of a list's length, None for a scalar
+
+
+@dataclass
+class _PlyElement:
+    name: str
+    count: int
+    line: int
+    props: list[_PlyProperty] = field(default_factory=list)
+
+
+def _ply_type(path: Path, lineno: int, name: str) -> str:
+    try:
+        return _PLY_TYPES[name]
+    except KeyError:
+        msg = f"{path} line {lineno}: unknown PLY property type {name!r}"
+        raise InvalidInputError(msg) from None
+
+
+def _parse_ply_header(path: Path, lines: list[str]) -> tuple[str, list[_PlyElement]]:
+    fmt: str | None = None
+    elements: list[_PlyElement] = []
+    for lineno, line in enumerate(lines[1:], start=2):
+        words = line.split()
+        if not words or words[0] in ("comment", "obj_info", "end_header"):
+            continue
+        if words[0] == "format":
+            if len(words) < 2 or words[1] not in _PLY_FORMATS:
+                msg = (f"{path} line {lineno}: unknown PLY format {' '.join(words[1:])!r}; "
+                       f"expected one of {', '.join(_PLY_FORMATS)}")
+                raise InvalidInputError(msg)
+            fmt = words[1]
+        elif words[0] == "element":
+            if len(words) != 3 or not words[2].isdigit():
+                msg = f"{path} line {lineno}: expected 'element <name> <count>', got {line!r}"
+                raise InvalidInputError(msg)
+            elements.append(_PlyElement(words[1], int(words[2]), lineno))
+        elif words[0] == "property":
+            if not elements:
+                msg = f"{path} line {lineno}: property before any element"
+                raise InvalidInputError(msg)
+            if len(words) == 5 and words[1] == "list":
+                prop = _PlyProperty(words[4], _ply_type(path, lineno, words[3]),
+                                    _ply_type(path, lineno, words[2]))
+            elif len(words) == 3:
+                prop = _PlyProperty(words[2], _ply_type(path, lineno, words[1]))
+            else:
+                msg = f"{path} line {lineno}: expected 'property <type> <name>', got {line!r}"
+                raise InvalidInputError(msg)
+            elements[-1].props.append(prop)
+        else:
+            msg = f"{path} line {lineno}: unknown PLY header keyword {words[0]!r}"
+            raise InvalidInputError(msg)
+    if fmt is None:
+        msg = f"{path}: the PLY header has no 'format' line"
         raise InvalidInputError(msg)
-    return pts
+    return fmt, elements
+
+
+def _ply_vertex(path: Path, elements: list[_PlyElement]) -> tuple[int, list[int]]:
+    """Index of the vertex element and the positions of its x, y, z properties."""
+    names = [e.name for e in elements]
+    if "vertex" not in names:
+        found = ", ".join(f"{e.name} ({e.count})" for e in elements) or "none"
+        msg = f"{path}: not a point cloud: the PLY has no 'vertex' element (elements: {found})"
+        raise InvalidInputError(msg)
+    vi = names.index("vertex")
+    vertex = elements[vi]
+    props = [p.name for p in vertex.props]
+    missing = [c for c in ("x", "y", "z") if c not in props]
+    if missing:
+        msg = (f"{path}: not a point cloud: the vertex element has no {'/'.join(missing)} "
+               f"propert{'y' if len(missing) == 1 else 'ies'} (it has: {', '.join(props) or 'none'})")
+        raise InvalidInputError(msg)
+    lists = [p.name for p in vertex.props if p.count_dtype is not None]
+    if lists:
+        msg = f"{path}: the vertex element has list properties ({', '.join(lists)}), which are not supported"
+        raise InvalidInputError(msg)
+    return vi, [props.index(c) for c in ("x", "y", "z")]
+
+
+def _skip_binary_element(path: Path, element: _PlyElement, data: bytes, pos: int, endian: str) -> int:
+    """Byte offset just past ``element`` in a binary body starting at ``pos``."""
+    truncated = (f"{path}: the file ends inside element {element.name!r} (declared {element.count} rows), "
+                 f"before the vertices")
+    if all(p.count_dtype is None for p in element.props):
+        end = pos + element.count * sum(np.dtype(p.dtype).itemsize for p in element.props)
+        if end > len(data):
+            raise InvalidInputError(truncated)
+        return end
+    for _ in range(element.count):
+        for p in element.props:
+            item = np.dtype(p.dtype).itemsize
+            if p.count_dtype is None:
+                pos += item
+                continue
+            size = np.dtype(p.count_dtype).itemsize
+            if pos + size > len(data):
+                raise InvalidInputError(truncated)
+            (n,) = struct.unpack_from(endian + np.dtype(p.count_dtype).char, data, pos)
+            pos += size + int(n) * item
+    if pos > len(data):
+        raise InvalidInputError(truncated)
+    return pos
+
+
+def _read_ply(path: Path, data: bytes) -> NDArray[np.float64]:
+    lines, body_at = _split_header(path, data, "PLY", "end_header")
+    fmt, elements = _parse_ply_header(path, lines)
+    vi, xyz = _ply_vertex(path, elements)
+    vertex = elements[vi]
+    n = vertex.count
+    last = vi == len(elements) - 1
+    log.debug("%s: PLY %s, %d vertices, elements %s", path, fmt, n, [e.name for e in elements])
+    if fmt == "ascii":
+        rows = _data_lines(data[body_at:])
+        before = sum(e.count for e in elements[:vi])  # ascii PLY: one row per line
+        held = max(0, len(rows) - before)
+        if held < n or (last and held > n):
+            after = f" (after {before} rows of earlier elements)" if before else ""
+            msg = f"{path}: header declares {n} vertices, file holds {held}{after}"
+            raise InvalidInputError(msg)
+        table = _parse_rows(path, rows[before:before + n], len(lines) + before + 1, len(vertex.props))
+        return table[:, xyz]
+    endian = _PLY_FORMATS[fmt]
+    pos = body_at
+    for element in elements[:vi]:
+        pos = _skip_binary_element(path, element, data, pos, endian)
+    dtype = np.dtype([(f"p{k}", endian + p.dtype) for k, p in enumerate(vertex.props)])
+    need = n * dtype.itemsize
+    avail = len(data) - pos
+    if avail < need:
+        msg = (f"{path}: header declares {n} vertices, file holds {avail // dtype.itemsize} "
+               f"({avail} bytes of vertex data at {dtype.itemsize} bytes each, need {need})")
+        raise InvalidInputError(msg)
+    if last:
+        _check_surplus(path, data, pos + need, n, "vertices")
+    rec = np.frombuffer(data, dtype=dtype, count=n, offset=pos)
+    out = np.empty((n, 3), dtype=np.float64)
+    for c, k in enumerate(xyz):
+        out[:, c] = rec[f"p{k}"]
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# PCD
+
+
+def _lzf_decompress(src: bytes, expected: int) -> bytes:
+    """liblzf decompression (the codec of PCD ``binary_compressed``); ValueError if corrupt."""
+    out = bytearray()
+    i, n = 0, len(src)
+    while i < n:
+        ctrl = src[i]
+        i += 1
+        if ctrl < 32:  # literal run of ctrl + 1 bytes
+            length = ctrl + 1
+            if i + length > n:
+                raise ValueError(f"literal run at byte {i - 1} runs past the end of the block")
+            out += src[i:i + length]
+            i += length
+        else:  # back reference: length (ctrl >> 5) + 2, distance from the low bits and the next byte
+            length = ctrl >> 5
+            if length == 7:
+                if i >= n:
+                    raise ValueError("block ends inside a back reference")
+                length += src[i]
+                i += 1
+            if i >= n:
+                raise ValueError("block ends inside a back reference")
+            back = ((ctrl & 0x1F) << 8) + src[i] + 1
+            i += 1
+            length += 2
+            start = len(out) - back
+            if start < 0:
+                raise ValueError(f"back reference {back} bytes before the start of the output")
+            if back >= length:
+                out += out[start:start + length]
+            else:  # overlapping copy repeats the last `back` bytes
+                out += (out[start:] * (length // back + 1))[:length]
+        if len(out) > expected:
+            raise ValueError(f"decompresses to more than the {expected} bytes declared")
+    return bytes(out)
+
+
+_PCD_KINDS = {"F": "f", "I": "i", "U": "u"}
+
+
+def _pcd_fields(path: Path, header: dict[str, tuple[int, list[str]]]) -> list[tuple[str, np.dtype[Any], int]]:
+    """(name, little-endian dtype, count) of every field."""
+    for key in ("FIELDS", "SIZE", "TYPE"):
+        if key not in header:
+            msg = f"{path}: the PCD header has no {key} line"
+            raise InvalidInputError(msg)
+    names = header["FIELDS"][1]
+    nf = len(names)
+    counts_words = header.get("COUNT", (0, ["1"] * nf))[1]
+    fields: list[tuple[str, np.dtype[Any], int]] = []
+    for key, words in (("SIZE", header["SIZE"][1]), ("TYPE", header["TYPE"][1]), ("COUNT", counts_words)):
+        if len(words) != nf:
+            lineno = header[key][0] if key in header else 0
+            msg = f"{path} line {lineno}: {key} has {len(words)} entries, FIELDS has {nf} ({' '.join(names)})"
+            raise InvalidInputError(msg)
+    for name, size, kind, count in zip(names, header["SIZE"][1], header["TYPE"][1], counts_words):
+        kind = kind.upper()
+        sizes = ("4", "8") if kind == "F" else ("1", "2", "4", "8")
+        if kind not in _PCD_KINDS or size not in sizes:
+            msg = f"{path} line {header['TYPE'][0]}: field {name!r} has unsupported TYPE {kind} SIZE {size}"
+            raise InvalidInputError(msg)
+        if not count.isdigit() or int(count) < 1:
+            msg = f"{path} line {header['COUNT'][0]}: field {name!r} has COUNT {count!r}, need 1 or more"
+            raise InvalidInputError(msg)
+        fields.append((name, np.dtype("<" + _PCD_KINDS[kind] + size), int(count)))
+    for c in ("x", "y", "z"):
+        found = [f for f in fields if f[0] == c]
+        if not found:
+            msg = f"{path}: not a point cloud: the PCD has no {c} field (FIELDS {' '.join(names)})"
+            raise InvalidInputError(msg)
+        if found[0][2] != 1:
+            msg = f"{path}: field {c} has COUNT {found[0][2]}, expected 1"
+            raise InvalidInputError(msg)
+    return fields
+
+
+def _pcd_count(path: Path, header: dict[str, tuple[int, list[str]]]) -> int:
+    def number(key: str) -> int | None:
+        if key not in header:
+            return None
+        lineno, words = header[key]
+        if len(words) != 1 or not words[0].isdigit():
+            msg = f"{path} line {lineno}: {key} must be one non-negative integer, got {' '.join(words)!r}"
+            raise InvalidInputError(msg)
+        return int(words[0])
+
+    points, width, height = number("POINTS"), number("WIDTH"), number("HEIGHT")
+    grid = None if width is None else width * (1 if height is None else height)
+    if points is not None and grid is not None and points != grid:
+        msg = f"{path}: header declares POINTS {points} but WIDTH*HEIGHT = {width}*{height or 1} = {grid}"
+        raise InvalidInputError(msg)
+    n = points if points is not None else grid
+    if n is None:
+        msg = f"{path}: the PCD header has neither POINTS nor WIDTH"
+        raise InvalidInputError(msg)
+    return n
+
+
+def _read_pcd(path: Path, data: bytes) -> NDArray[np.float64]:
+    lines, body_at = _split_header(path, data, "PCD", "DATA")
+    header: dict[str, tuple[int, list[str]]] = {}
+    for lineno, line in enumerate(lines, start=1):
+        words = line.split()
+        if not words or words[0].startswith("#"):
+            continue
+        key = words[0].upper()
+        if key == "COLUMNS":  # PCD v.5 and older spelled FIELDS this way
+            key = "FIELDS"
+        header[key] = (lineno, words[1:])
+    data_line, data_words = header["DATA"]
+    mode = data_words[0].lower() if data_words else ""
+    if mode not in ("ascii", "binary", "binary_compressed"):
+        msg = (f"{path} line {data_line}: unknown DATA {' '.join(data_words)!r}; "
+               f"expected ascii, binary or binary_compressed")
+        raise InvalidInputError(msg)
+    fields = _pcd_fields(path, header)
+    n = _pcd_count(path, header)
+    names = [f[0] for f in fields]
+    log.debug("%s: PCD %s, %d points, fields %s", path, mode, n, names)
+    if n == 0:
+        return np.empty((0, 3), dtype=np.float64)
+    out = np.empty((n, 3), dtype=np.float64)
+    if mode == "ascii":
+        rows = _data_lines(data[body_at:])
+        if len(rows) != n:
+            msg = f"{path}: header declares {n} points, file holds {len(rows)}"
+            raise InvalidInputError(msg)
+        starts = np.cumsum([0] + [f[2] for f in fields])
+        table = _parse_rows(path, rows, len(lines) + 1, int(starts[-1]))
+        for c, name in enumerate(("x", "y", "z")):
+            out[:, c] = table[:, starts[names.index(name)]]
+        return out
+    point_size = sum(f[1].itemsize * f[2] for f in fields)
+    if mode == "binary":
+        avail = len(data) - body_at
+        if avail < n * point_size:
+            msg = (f"{path}: header declares {n} points, file holds {avail // point_size} "
+                   f"({avail} bytes of binary data at {point_size} bytes each, need {n * point_size})")
+            raise InvalidInputError(msg)
+        _check_surplus(path, data, body_at + n * point_size, n, "points")
+        dtype = np.dtype([(f"f{k}", f[1], (f[2],)) if f[2] > 1 else (f"f{k}", f[1])
+                          for k, f in enumerate(fields)])
+        rec = np.frombuffer(data, dtype=dtype, count=n, offset=body_at)
+        for c, name in enumerate(("x", "y", "z")):
+            out[:, c] = rec[f"f{names.index(name)}"]
+        return out
+    # binary_compressed: uint32 compressed size, uint32 uncompressed size, then an LZF block that
+    # holds the fields one after another (all x, then all y, ...), not point by point
+    if len(data) - body_at < 8:
+        msg = (f"{path}: binary_compressed body is {len(data) - body_at} bytes, "
+               f"shorter than its 8-byte size prefix")
+        raise InvalidInputError(msg)
+    comp, raw = struct.unpack_from("<II", data, body_at)
+    avail = len(data) - body_at - 8
+    if avail < comp:
+        msg = (f"{path}: binary_compressed block declares {comp} compressed bytes, "
+               f"file holds {avail} (truncated)")
+        raise InvalidInputError(msg)
+    if raw != n * point_size:
+        msg = (f"{path}: header declares {n} points ({n * point_size} bytes at {point_size} each), "
+               f"the compressed block holds {raw} bytes ({raw / point_size:g} points)")
+        raise InvalidInputError(msg)
+    _check_surplus(path, data, body_at + 8 + comp, n, "points")
+    try:
+        plain = _lzf_decompress(data[body_at + 8:body_at + 8 + comp], raw)
+    except ValueError as exc:
+        msg = f"{path}: corrupt binary_compressed data ({exc})"
+        raise InvalidInputError(msg) from None
+    if len(plain) != raw:
+        msg = f"{path}: binary_compressed block decompresses to {len(plain)} bytes, header declares {raw}"
+        raise InvalidInputError(msg)
+    offsets = np.cumsum([0] + [n * f[1].itemsize * f[2] for f in fields])
+    for c, name in enumerate(("x", "y", "z")):
+        k = names.index(name)
+        out[:, c] = np.frombuffer(plain, dtype=fields[k][1], count=n, offset=int(offsets[k]))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# LAS / LAZ
+
+
+def _read_las(path: Path) -> NDArray[np.float64]:
+    """LAS/LAZ through laspy: the scaled coordinates ``X * scale + offset`` as float64."""
+    laz = path.suffix.lower() == ".laz"
+    try:
+        import laspy
+    except ImportError:
+        need = ("pip install laspy lazrs (laspy, with the lazrs backend for .laz)" if laz
+                else "pip install laspy")
+        msg = f"{path}: reading {path.suffix.lower()} files needs the optional package laspy: {need}"
+        raise InvalidInputError(msg) from None
+    if laz and not laspy.LazBackend.detect_available():
+        msg = f"{path}: reading .laz needs a LAZ backend for laspy: pip install lazrs"
+        raise InvalidInputError(msg)
+    try:
+        with laspy.open(path) as reader:
+            declared = int(reader.header.point_count)
+            if not laz:  # uncompressed: the point records must all be there
+                start, size = int(reader.header.offset_to_point_data), int(reader.header.point_format.size)
+                avail = path.stat().st_size - start
+                if avail < declared * size:
+                    msg = (f"{path}: header declares {declared} points, file holds {max(avail, 0) // size} "
+                           f"({avail} bytes of point records at {size} bytes each, need {declared * size})")
+                    raise InvalidInputError(msg)
+            las = reader.read()
+    except InvalidInputError:
+        raise
+    except Exception as exc:  # laspy raises LaspyException, ValueError, struct.error, ... for bad files
+        msg = f"{path}: not a readable {path.suffix.lower()[1:].upper()} file ({type(exc).__name__}: {exc})"
+        raise InvalidInputError(msg) from None
+    held = len(las.points)
+    if held != declared:
+        msg = f"{path}: header declares {declared} points, file holds {held}"
+        raise InvalidInputError(msg)
+    scales = np.asarray(las.header.scales, dtype=np.float64)
+    offsets = np.asarray(las.header.offsets, dtype=np.float64)
+    out = np.empty((held, 3), dtype=np.float64)
+    for c, raw in enumerate((las.X, las.Y, las.Z)):
+        out[:, c] = np.asarray(raw, dtype=np.float64) * scales[c] + offsets[c]
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# public
 
 
 def read_points(path: str | Path) -> NDArray[np.float64]:
-    """The (N, 3) float64 points of a file; raises :class:`InvalidInputError` for a missing,
-    unreadable, empty or unsupported file."""
+    """The (N, 3) float64 points of a file, in the file's own frame and order.
+
+    Formats by suffix (case-insensitive): .npy (first 3 columns of a 2-D numeric array), .ply
+    (ascii, binary little/big endian; the x, y, z of the vertex element), .pcd (ascii, binary,
+    binary_compressed; fields x, y, z), .bin (KITTI velodyne, float32 x y z r), .xyz/.txt/.pts
+    (whitespace-separated table, first 3 columns), .las/.laz (scaled coordinates, needs laspy).
+
+    Rows with NaN or infinite coordinates are kept (the caller's preprocessing drops them).
+
+    Raises :class:`InvalidInputError` for a missing, unreadable, empty, truncated or unsupported
+    file, for a header whose point count disagrees with the body, and for a file without x/y/z.
+    """
     p = Path(path)
     if not p.exists():
         msg = f"{p}: no such file"
@@ -97,9 +570,20 @@ def read_points(path: str | Path) -> NDArray[np.float64]:
     elif suffix == ".bin":
         pts = _read_kitti_bin(p)
     elif suffix in (".ply", ".pcd"):
-        pts = _read_open3d(p)
+        data = _read_bytes(p)
+        head = data[:64]
+        if suffix == ".ply":
+            magic_ok = head.startswith(b"ply") and head[3:4] in (b"\n", b"\r", b" ", b"\t")
+        else:
+            magic_ok = head.lstrip().startswith((b"#", b"VERSION", b"FIELDS"))
+        if not magic_ok:
+            msg = f"{p}: not a {suffix[1:].upper()} file (header starts {head[:16]!r})"
+            raise InvalidInputError(msg)
+        pts = _read_ply(p, data) if suffix == ".ply" else _read_pcd(p, data)
     elif suffix in (".xyz", ".txt", ".pts"):
         pts = _read_text(p)
+    elif suffix in (".las", ".laz"):
+        pts = _read_las(p)
     else:
         msg = f"{p}: unsupported file type {suffix or '(none)'}; use one of {', '.join(POINT_SUFFIXES)}"
         raise InvalidInputError(msg)
@@ -108,3 +592,54 @@ def read_points(path: str | Path) -> NDArray[np.float64]:
         raise InvalidInputError(msg)
     log.debug("read %d points from %s", pts.shape[0], p)
     return np.ascontiguousarray(pts)
+
+
+def write_points(path: str | Path, points: ArrayLike) -> None:
+    """Write (N, 3) points (any frame; written as given) so that :func:`read_points` returns them
+    bit for bit.
+
+    * ``.ply``: binary little endian, ``element vertex N`` with ``property double x/y/z`` (float64).
+    * ``.pcd``: PCD v0.7, ``FIELDS x y z``, ``SIZE 8 8 8``, ``TYPE F F F`` (float64), ``DATA binary``,
+      WIDTH N, HEIGHT 1 (unorganised).
+    * ``.npy``: a float64 (N, 3) array.
+
+    Raises :class:`InvalidInputError` for another suffix, for input that is not a non-empty
+    (N, 3) array of finite numbers, or when the file cannot be written.
+    """
+    p = Path(path)
+    suffix = p.suffix.lower()
+    if suffix not in WRITE_SUFFIXES:
+        msg = f"{p}: cannot write {suffix or '(no suffix)'} files; use one of {', '.join(WRITE_SUFFIXES)}"
+        raise InvalidInputError(msg)
+    arr = np.asarray(points)
+    if not (np.issubdtype(arr.dtype, np.number) and not np.issubdtype(arr.dtype, np.complexfloating)):
+        msg = f"{p}: points must be a real numeric array, got dtype {arr.dtype}"
+        raise InvalidInputError(msg)
+    if arr.ndim != 2 or arr.shape[1] != 3 or arr.shape[0] == 0:
+        msg = f"{p}: points must have shape (N, 3) with N >= 1, got {arr.shape}"
+        raise InvalidInputError(msg)
+    pts = np.ascontiguousarray(arr, dtype="<f8")
+    bad = ~np.isfinite(pts).all(axis=1)
+    if bad.any():
+        msg = (f"{p}: {int(bad.sum())} of {pts.shape[0]} points have NaN or inf coordinates "
+               f"(first at row {int(np.argmax(bad))}); drop them before writing")
+        raise InvalidInputError(msg)
+    n = pts.shape[0]
+    if suffix == ".ply":
+        head = ("ply\nformat binary_little_endian 1.0\ncomment written by scanreg\n"
+                f"element vertex {n}\nproperty double x\nproperty double y\nproperty double z\nend_header\n")
+    elif suffix == ".pcd":
+        head = ("# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z\nSIZE 8 8 8\n"
+                f"TYPE F F F\nCOUNT 1 1 1\nWIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\n"
+                "DATA binary\n")
+    try:
+        with p.open("wb") as fh:
+            if suffix == ".npy":
+                np.save(fh, pts, allow_pickle=False)
+            else:
+                fh.write(head.encode("ascii"))
+                fh.write(pts.tobytes())
+    except OSError as exc:
+        msg = f"{p}: cannot write ({exc.strerror})"
+        raise InvalidInputError(msg) from None
+    log.debug("wrote %d points to %s", n, p)
