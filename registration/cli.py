@@ -63,7 +63,7 @@ def _describe(kind: str, model: Any) -> str:
 @app.command()
 def fit(
     model: Annotated[ModelName, typer.Argument(help="Model to fit.")],
-    file: Annotated[Path, typer.Argument(help="Points: .npy, .ply, .pcd, .xyz/.txt/.pts.")],
+    file: Annotated[Path, typer.Argument(help="Points: .npy, .ply, .pcd, KITTI .bin, .las/.laz, .xyz/.txt/.pts.")],
     threshold: Annotated[float | None, typer.Option(help="Inlier distance (not needed for lmeds).")] = None,
     method: Annotated[MethodName, typer.Option(help="Scoring.")] = MethodName.msac,
     confidence: Annotated[float, typer.Option(help="Probability of finding the model.")] = 0.999,
@@ -96,6 +96,49 @@ def fit(
     table.add_row("rejected early", f"{res.num_verify_rejected:,} by {res.verifier}")
     table.add_row("time", f"{res.elapsed * 1e3:.1f} ms")
     console.print(table)
+
+
+@app.command()
+def align(
+    source: Annotated[Path, typer.Argument(help="Source scan (moved into the target frame).")],
+    target: Annotated[Path, typer.Argument(help="Target scan.")],
+    voxel_size: Annotated[float | None, typer.Option(help="Voxel size in scan units (default: chosen from the scans).")] = None,
+    seed: Annotated[int, typer.Option(help="Random seed (reproducible runs).")] = 0,
+    init: Annotated[Path | None, typer.Option(help="Initial guess of T_target_source, a 4x4 text matrix.")] = None,
+    out: Annotated[Path | None, typer.Option(help="Write the 4x4 result here.")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+) -> None:
+    """Find the rigid transform that maps SOURCE into the frame of TARGET.
+
+    Exit code 0: a trustworthy alignment; 3: the registration ran but found none; 2: bad input.
+    """
+    from .io import read_points
+    from .pipeline import RegistrationConfig, register
+    from .poses import read_pose, write_pose
+    from .robust import warmup
+
+    cfg = RegistrationConfig(voxel_size=voxel_size, seed=seed)
+    t_init = read_pose(init) if init is not None else None
+    src = read_points(source)
+    tgt = read_points(target)
+    warmup()
+    res = register(src, tgt, cfg, init=t_init)
+    if out is not None:
+        write_pose(out, res.transformation)
+    if as_json:
+        typer.echo(json.dumps(res.to_json()))
+    else:
+        console = Console()
+        table = Table(title=f"{source.name} -> {target.name}", show_header=False)
+        table.add_row("success", "yes" if res.success else f"no ({res.diagnostics.get('failure', '')})")
+        table.add_row("transformation", np.array2string(np.asarray(res.transformation), precision=5, suppress_small=True))
+        table.add_row("fitness / rmse", f"{res.fitness:.3f} / {res.inlier_rmse:.4f}")
+        table.add_row("inliers", f"{res.num_inliers} of {res.num_correspondences} correspondences")
+        table.add_row("voxel size", f"{res.diagnostics.get('voxel_size', float('nan')):.4g}")
+        table.add_row("time", ", ".join(f"{k} {v * 1e3:.0f} ms" for k, v in res.timings.items()))
+        console.print(table)
+    if not res.success:
+        raise typer.Exit(EXIT_NO_RESULT)
 
 
 @app.command()
@@ -148,6 +191,24 @@ def demo(
         f"rigid transform from 5,000 correspondences (90 % outliers): rotation error {r_err:.3f} deg, "
         f"translation error {100 * t_err:.2f} cm, {rig.num_inliers} inliers of {int(corr.inlier_mask.sum())}, "
         f"{rig.elapsed * 1e3:.0f} ms"
+    )
+    from .pipeline import RegistrationConfig, register
+
+    rng = np.random.default_rng(seed)
+    source = scene.data[rng.random(points) < 0.4]
+    target = scene.data[rng.random(points) < 0.4]
+    d = np.eye(4)
+    d[:3, :3] = synthetic.random_rotation(rng)
+    d[:3, 3] = rng.uniform(-10, 10, size=3)
+    moved = source @ d[:3, :3].T + d[:3, 3]
+    reg = register(moved, target, RegistrationConfig(seed=seed))  # voxel size chosen from the scans
+    err = d @ np.asarray(reg.transformation)  # the truth is inv(d), so this is the error
+    r_err = np.degrees(np.arccos(np.clip((np.trace(err[:3, :3]) - 1) / 2, -1, 1)))
+    console.print(
+        f"registration of two samplings of the scene, source moved by a random {np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1))):.0f} deg "
+        f"rotation: success {reg.success}, rotation error {r_err:.3f} deg, translation error "
+        f"{100 * float(np.linalg.norm(err[:3, 3])):.1f} cm, fitness {reg.fitness:.2f}, "
+        + ", ".join(f"{k} {v * 1e3:.0f} ms" for k, v in reg.timings.items())
     )
     console.print(f"[dim]demo done in {time.perf_counter() - t0:.1f} s[/dim]")
 

@@ -19,6 +19,8 @@ def format_validation_error(exc: ValidationError, prefix: str = "") -> str:
         msg = err.get("msg", "invalid")
         if err.get("type") == "extra_forbidden":
             parts.append(f"{prefix}{loc}: unknown option")
+        elif err.get("type") == "value_error" and isinstance(err.get("ctx", {}).get("error"), InvalidInputError):
+            parts.append(f"{prefix}{loc}: {err['ctx']['error']}")  # a nested section's own message
         elif "input" in err:
             parts.append(f"{prefix}{loc}: {msg[0].lower() + msg[1:]}, got {err['input']!r}")
         else:

@@ -16,6 +16,7 @@ def test_readme_python_examples_run() -> None:
         exec(compile(block, str(README), "exec"), namespace)
     assert namespace["walls"] and len(namespace["walls"]) == 6  # type: ignore[arg-type]
     assert abs(namespace["r"].inlier_ratio - 0.2) < 0.03  # type: ignore[attr-defined]
+    assert namespace["result"].success  # type: ignore[attr-defined]
 
 
 def test_readme_starts_with_the_two_commands() -> None:

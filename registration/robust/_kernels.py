@@ -8,7 +8,7 @@ Determinism: batch kernels run one hypothesis per thread (``prange`` over hypoth
 hypothesis evaluated sequentially, so results do not depend on the number of threads.
 Whole-data reductions use a fixed number of chunks, summed in order, for the same reason.
 
-Threads: every parallel kernel has a ``*_serial`` twin computing the same numbers on the
+Threads: parallel kernels have serial twins (or a ``parallel`` flag) computing the same numbers on the
 calling thread. The engine uses the parallel one only where a call has millions of residuals
 to compute: waking threads costs more than small work, and on a machine whose cores are busy
 an OpenMP barrier can wait a whole scheduler time slice for a descheduled thread.
@@ -205,6 +205,25 @@ def _edge_lengths_agree(data, s, m, ratio):  # pragma: no cover - compiled
     return True
 
 
+@njit(cache=True, inline="always")
+def _edge_sq(data, a, b, off):  # pragma: no cover - compiled
+    x = data[a, off] - data[b, off]
+    y = data[a, off + 1] - data[b, off + 1]
+    z = data[a, off + 2] - data[b, off + 2]
+    return x * x + y * y + z * z
+
+
+@njit(cache=True, inline="always")
+def _edges3_agree(data, i, j, k, r2):  # pragma: no cover - compiled
+    """The edge-length test of a 3-correspondence sample on squared lengths."""
+    for a, b in ((i, j), (j, k), (i, k)):
+        ds = _edge_sq(data, a, b, 0)
+        dt = _edge_sq(data, a, b, 3)
+        if ds < r2 * dt or dt < r2 * ds:
+            return False
+    return True
+
+
 @njit(cache=True)
 def kabsch(src, tgt, w, out):  # pragma: no cover - compiled
     """Weighted least-squares rotation and translation with ``tgt ~ R src + t``.
@@ -359,7 +378,16 @@ def fit_minimal_batch(kind, data, samples, edge_ratio, params, status):  # pragm
     Serial on purpose: a minimal fit costs tens of nanoseconds, less than waking threads.
     """
     n = samples.shape[0]
+    r2 = edge_ratio * edge_ratio
     for h in range(n):
+        if kind == RIGID and edge_ratio > 0.0 and samples.shape[1] == 3:
+            # the edge-length test inline, on scalars: most outlier samples end here
+            if not _edges3_agree(data, samples[h, 0], samples[h, 1], samples[h, 2], r2):
+                status[h] = STATUS_PRETEST
+                continue
+            s = samples[h]
+            status[h] = _fit_rigid3(data, s, 3, 0.0, params[h])
+            continue
         s = samples[h]
         out = params[h]
         if kind == PLANE:
@@ -449,42 +477,52 @@ def _score_one(kind, p, data, thr_sq, scorer, sample_size, sigma_sq, dof, nu,
 
 
 @njit(cache=True)
-def _score_into(h, kind, params, status, data, thr_sq, scorer, sample_size, sigma_sq, dof, nu,
+def _score_rows(rows, kind, params, data, thr_sq, scorer, sample_size, sigma_sq, dof, nu,
                 verifier, log_a, log_in, log_out, tdd_idx, cost, inliers, evaluated, rejected, aux):  # pragma: no cover
-    if status[h] != STATUS_OK:
-        cost[h] = np.inf
-        inliers[h] = 0
-        evaluated[h] = 0
-        rejected[h] = False
-        aux[h] = 0.0
-        return
-    c, i, e, r, a = _score_one(kind, params[h], data, thr_sq, scorer, sample_size, sigma_sq,
-                               dof, nu, verifier, log_a, log_in, log_out, tdd_idx[h])
-    cost[h] = c
-    inliers[h] = i
-    evaluated[h] = e
-    rejected[h] = r
-    aux[h] = a
+    for q in range(rows.shape[0]):
+        h = rows[q]
+        c, i, e, r, a = _score_one(kind, params[h], data, thr_sq, scorer, sample_size, sigma_sq,
+                                   dof, nu, verifier, log_a, log_in, log_out, tdd_idx[h])
+        cost[h] = c
+        inliers[h] = i
+        evaluated[h] = e
+        rejected[h] = r
+        aux[h] = a
 
 
 @njit(cache=True, parallel=True)
+def _score_rows_parallel(rows, kind, params, data, thr_sq, scorer, sample_size, sigma_sq, dof, nu,
+                         verifier, log_a, log_in, log_out, tdd_idx, cost, inliers, evaluated, rejected,
+                         aux):  # pragma: no cover
+    for q in prange(rows.shape[0]):
+        h = rows[q]
+        c, i, e, r, a = _score_one(kind, params[h], data, thr_sq, scorer, sample_size, sigma_sq,
+                                   dof, nu, verifier, log_a, log_in, log_out, tdd_idx[h])
+        cost[h] = c
+        inliers[h] = i
+        evaluated[h] = e
+        rejected[h] = r
+        aux[h] = a
+
+
 def score_batch(kind, params, status, data, thr_sq, scorer, sample_size, sigma_sq, dof, nu,
-                verifier, log_a, log_in, log_out, tdd_idx,
-                cost, inliers, evaluated, rejected, aux):  # pragma: no cover - compiled
+                verifier, log_a, log_in, log_out, tdd_idx, cost, inliers, evaluated, rejected, aux,
+                parallel=False):
     """Verify and score every hypothesis with ``status == STATUS_OK``; others get cost inf.
-    One hypothesis per thread; :func:`score_batch_serial` is the same on the calling thread."""
-    for h in prange(params.shape[0]):
-        _score_into(h, kind, params, status, data, thr_sq, scorer, sample_size, sigma_sq, dof, nu,
-                    verifier, log_a, log_in, log_out, tdd_idx, cost, inliers, evaluated, rejected, aux)
 
-
-@njit(cache=True)
-def score_batch_serial(kind, params, status, data, thr_sq, scorer, sample_size, sigma_sq, dof, nu,
-                       verifier, log_a, log_in, log_out, tdd_idx,
-                       cost, inliers, evaluated, rejected, aux):  # pragma: no cover - compiled
-    for h in range(params.shape[0]):
-        _score_into(h, kind, params, status, data, thr_sq, scorer, sample_size, sigma_sq, dof, nu,
-                    verifier, log_a, log_in, log_out, tdd_idx, cost, inliers, evaluated, rejected, aux)
+    Only the fitted rows reach the compiled loop (most samples of a hard problem are rejected
+    before fitting); ``parallel`` puts one hypothesis per thread.
+    """
+    cost.fill(np.inf)
+    inliers.fill(0)
+    evaluated.fill(0)
+    rejected.fill(False)
+    aux.fill(0.0)
+    rows = np.flatnonzero(status == STATUS_OK)
+    if rows.size:
+        fn = _score_rows_parallel if parallel else _score_rows
+        fn(rows, kind, params, data, thr_sq, scorer, sample_size, sigma_sq, dof, nu, verifier, log_a, log_in,
+           log_out, tdd_idx, cost, inliers, evaluated, rejected, aux)
 
 
 @njit(cache=True, parallel=True)

@@ -291,7 +291,7 @@ def run_prepared(
     w_cap = 0.5 if isinstance(scorer_obj, Lmeds) else 1.0
     log_failure = math.log(1.0 - stop.confidence)
     stop_inliers = -1 if stop.stop_inliers is None else stop.stop_inliers
-    per_hypothesis = float(n)  # residuals a verified hypothesis reads, as last seen
+    per_sample = float(n)  # residuals read per drawn sample, as last seen
 
     while t < stop.max_iterations:
         if deadline is not None and time.perf_counter() >= deadline:
@@ -311,11 +311,11 @@ def run_prepared(
             rejected = np.empty(b, dtype=np.bool_)
             aux = np.empty(b)
             # parallel only for a batch expected to read millions of residuals (the last batch's
-            # reads per hypothesis predict this one's; the choice never changes the numbers)
-            score = K.score_batch if b * per_hypothesis >= K.PARALLEL_MIN_WORK else K.score_batch_serial
-            score(model.kind, params, status, data_eval, problem.thr_sq, scorer_obj.kernel_id, s,
-                  problem.sigma_sq, float(problem.dof), problem.nu, vkind, log_a, log_in, log_out,
-                  tdd_idx, cost, inl, evaluated, rejected, aux)
+            # reads per drawn sample predict this one's; the choice never changes the numbers)
+            K.score_batch(model.kind, params, status, data_eval, problem.thr_sq, scorer_obj.kernel_id, s,
+                          problem.sigma_sq, float(problem.dof), problem.nu, vkind, log_a, log_in, log_out,
+                          tdd_idx, cost, inl, evaluated, rejected, aux,
+                          parallel=b * per_sample >= K.PARALLEL_MIN_WORK)
         else:
             cost, inl, evaluated, rejected, aux = _score_numpy(problem, data_eval, params, status, vkind, sprt, tdd_idx)
 
@@ -333,8 +333,7 @@ def run_prepared(
         counts["hyp"] += n_ok
         counts["rej"] += n_rej
         counts["pts"] += n_ev
-        if n_ok:
-            per_hypothesis = max(1.0, n_ev / n_ok)
+        per_sample = n_ev / max(b, 1)
         t += b
 
         new_best = h >= 0

@@ -1,0 +1,313 @@
+"""Global estimation: the rigid transform from putative correspondences, from any starting pose.
+
+Correspondence RANSAC on the engine's :class:`~registration.robust.RigidTransform` model, with
+what rigid motion allows:
+
+* the pairwise edge-length test on every sample before a model is fitted (a rigid motion
+  keeps distances), and
+* :class:`CompatibilitySampler`, which samples from the compatibility graph of the
+  correspondences (two correspondences are compatible when the distance between their
+  source points matches the distance between their target points, in the spirit of SC2-PCR
+  and max-clique methods). All three correspondences of a sample are pairwise compatible and
+  the first is drawn with probability growing with its degree, so inlier ratios of 1 % and
+  below stay solvable where uniform sampling would need millions of samples.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from typing import Any
+
+import numpy as np
+from numba import njit, prange
+from numpy.typing import NDArray
+from pydantic import Field
+
+from .errors import InvalidInputError, NoConsensusError
+from .robust import RansacResult, RigidTransform, StoppingCriteria, StopReason, UniformSampler, as_generator
+from .robust.estimator import run_prepared
+from .robust.models import validate_points
+from .robust.sampling import ProsacSampler
+from .settings import Settings
+from .matching import Correspondences
+
+__all__ = ["CompatibilitySampler", "compatibility_graph", "estimate_global_transform"]
+
+log = logging.getLogger(__name__)
+
+IntArray = NDArray[np.int64]
+FloatArray = NDArray[np.float64]
+
+
+@njit(cache=True, parallel=True)
+def _degrees(src, tgt, tol):  # pragma: no cover - compiled
+    m = src.shape[0]
+    deg = np.zeros(m, dtype=np.int64)
+    for i in prange(m):
+        c = 0
+        for j in range(m):
+            if j == i:
+                continue
+            ds = 0.0
+            dt = 0.0
+            for k in range(3):
+                u = src[i, k] - src[j, k]
+                v = tgt[i, k] - tgt[j, k]
+                ds += u * u
+                dt += v * v
+            if abs(math.sqrt(ds) - math.sqrt(dt)) <= tol:
+                c += 1
+        deg[i] = c
+    return deg
+
+
+@njit(cache=True, parallel=True)
+def _fill_neighbours(src, tgt, tol, indptr, indices):  # pragma: no cover - compiled
+    m = src.shape[0]
+    for i in prange(m):
+        pos = indptr[i]
+        for j in range(m):
+            if j == i:
+                continue
+            ds = 0.0
+            dt = 0.0
+            for k in range(3):
+                u = src[i, k] - src[j, k]
+                v = tgt[i, k] - tgt[j, k]
+                ds += u * u
+                dt += v * v
+            if abs(math.sqrt(ds) - math.sqrt(dt)) <= tol:
+                indices[pos] = j
+                pos += 1
+
+
+def compatibility_graph(source_points: Any, target_points: Any, tolerance: float) -> tuple[IntArray, IntArray]:
+    """The compatibility graph of correspondences ``source_points[i] <-> target_points[i]``.
+
+    ``i`` and ``j`` are compatible when ``| |s_i - s_j| - |t_i - t_j| | <= tolerance``. Returns
+    the graph in CSR form: ``indptr`` (M + 1,) and ``indices`` (neighbours of ``i`` are
+    ``indices[indptr[i]:indptr[i + 1]]``, ascending). Costs O(M^2) time, O(edges) memory.
+    """
+    src = validate_points(source_points, (3,), "source_points")
+    tgt = validate_points(target_points, (3,), "target_points")
+    if src.shape[0] != tgt.shape[0]:
+        msg = f"source_points and target_points differ in length: {src.shape[0]} and {tgt.shape[0]}"
+        raise InvalidInputError(msg)
+    if not math.isfinite(tolerance) or tolerance <= 0:
+        msg = f"tolerance must be positive and finite, got {tolerance}"
+        raise InvalidInputError(msg)
+    deg = _degrees(src, tgt, float(tolerance))
+    indptr = np.zeros(src.shape[0] + 1, dtype=np.int64)
+    np.cumsum(deg, out=indptr[1:])
+    indices = np.empty(int(indptr[-1]), dtype=np.int64)
+    _fill_neighbours(src, tgt, float(tolerance), indptr, indices)
+    return indptr, indices
+
+
+@njit(cache=True)
+def _is_neighbour(indptr, indices, i, j):  # pragma: no cover - compiled
+    lo = indptr[i]
+    hi = indptr[i + 1]
+    while lo < hi:  # binary search in the sorted neighbour list
+        mid = (lo + hi) // 2
+        v = indices[mid]
+        if v == j:
+            return True
+        if v < j:
+            lo = mid + 1
+        else:
+            hi = mid
+    return False
+
+
+@njit(cache=True)
+def _draw_compatible(cdf, indptr, indices, u, tries, out):  # pragma: no cover - compiled
+    """Samples (seed, two of its neighbours compatible with each other) from uniforms ``u``.
+
+    ``u`` is (B, 3 * tries); a row that finds no compatible triple in ``tries`` attempts falls
+    back to its last attempt (which the edge-length test then rejects cheaply).
+    """
+    b = out.shape[0]
+    m = cdf.shape[0]
+    for h in range(b):
+        for a in range(tries):
+            x = u[h, 3 * a]
+            i = np.searchsorted(cdf, x, side="right")
+            if i >= m:
+                i = m - 1
+            d = indptr[i + 1] - indptr[i]
+            if d < 2:
+                continue
+            p = min(np.int64(u[h, 3 * a + 1] * d), d - 1)
+            q = min(np.int64(u[h, 3 * a + 2] * (d - 1)), d - 2)
+            if q >= p:
+                q += 1
+            j = indices[indptr[i] + p]
+            k = indices[indptr[i] + q]
+            out[h, 0] = i
+            out[h, 1] = j
+            out[h, 2] = k
+            if _is_neighbour(indptr, indices, j, k):
+                break
+
+
+@njit(cache=True)
+def _all_inlier_probability(prob, indptr, indices, inlier):  # pragma: no cover - compiled
+    """P(a drawn sample is all inliers) ~ sum over inlier seeds of P(seed) * P(2 inlier neighbours)."""
+    total = 0.0
+    for i in range(prob.shape[0]):
+        if not inlier[i] or prob[i] == 0.0:
+            continue
+        d = indptr[i + 1] - indptr[i]
+        if d < 2:
+            continue
+        a = 0
+        for e in range(indptr[i], indptr[i + 1]):
+            if inlier[indices[e]]:
+                a += 1
+        total += prob[i] * (a / d) * ((a - 1) / (d - 1))
+    return total
+
+
+class _CompatibilityRun:
+    has_own_bound = True
+
+    def __init__(self, prob: FloatArray, indptr: IntArray, indices: IntArray, rng: np.random.Generator,
+                 tries: int, members: IntArray) -> None:
+        self.prob, self.indptr, self.indices, self.rng, self.tries = prob, indptr, indices, rng, tries
+        self.members = members  # graph node -> row of the data
+        self.cdf = np.cumsum(prob)
+        self.cdf[-1] = 1.0
+
+    def draw(self, count: int) -> IntArray:
+        out = np.zeros((count, 3), dtype=np.int64)  # a row left unset is degenerate, never garbage
+        _draw_compatible(self.cdf, self.indptr, self.indices, self.rng.random((count, 3 * self.tries)),
+                         self.tries, out)
+        return self.members[out]
+
+    def stopping_bound(self, inlier_mask: NDArray[np.bool_], confidence: float) -> float | None:
+        from .robust import iteration_bound
+
+        p = _all_inlier_probability(self.prob, self.indptr, self.indices, inlier_mask[self.members])
+        return iteration_bound(p ** (1.0 / 3.0), 3, confidence)
+
+
+class CompatibilitySampler(Settings):
+    """Samples triples of pairwise-compatible correspondences, seeds weighted by degree.
+
+    ``source_points`` and ``target_points`` (M, 3) are the correspondences' end points;
+    ``tolerance`` the length difference two compatible pairs may have (about twice the inlier
+    threshold, as the noise of both ends adds up). Seeds are drawn with probability
+    proportional to ``degree ** degree_power``. ``candidates`` (indices into the M rows)
+    restricts the graph, which costs O(len(candidates)^2), to those rows (e.g. the best by
+    feature quality); hypotheses are still scored on all M. Its stopping bound uses the
+    probability that its own draws are all inliers, estimated on the best model's inliers.
+    """
+
+    source_points: Any = Field(repr=False)
+    target_points: Any = Field(repr=False)
+    tolerance: float = Field(gt=0)
+    degree_power: float = Field(2.0, ge=0)
+    tries: int = Field(8, ge=1)
+    candidates: Any = Field(None, repr=False)
+
+    def start(self, n: int, sample_size: int, rng: np.random.Generator) -> _CompatibilityRun:
+        if sample_size != 3:
+            msg = f"CompatibilitySampler draws 3 correspondences, the model needs {sample_size}"
+            raise InvalidInputError(msg)
+        src = validate_points(self.source_points, (3,), "source_points")
+        tgt = validate_points(self.target_points, (3,), "target_points")
+        if src.shape[0] != n:
+            msg = f"CompatibilitySampler holds {src.shape[0]} correspondences, the data {n}"
+            raise InvalidInputError(msg)
+        members = np.arange(n, dtype=np.int64) if self.candidates is None else np.asarray(self.candidates, np.int64)
+        if members.ndim != 1 or members.size < 3 or members.min() < 0 or members.max() >= n:
+            msg = f"candidates must be at least 3 indices in [0, {n}), got {members.size}"
+            raise InvalidInputError(msg)
+        indptr, indices = compatibility_graph(src[members], tgt[members], self.tolerance)
+        deg = np.diff(indptr).astype(np.float64)
+        w = np.where(deg >= 2, deg, 0.0) ** self.degree_power
+        if w.sum() <= 0:
+            msg = f"no correspondence is compatible with two others (tolerance {self.tolerance}): no rigid sample exists"
+            raise InvalidInputError(msg)
+        log.debug("compatibility graph: %d nodes, %d edges, max degree %d", members.size, indices.size, deg.max())
+        return _CompatibilityRun(w / w.sum(), indptr, indices, rng, self.tries, members)
+
+
+def estimate_global_transform(
+    source_points: Any,
+    target_points: Any,
+    correspondences: Correspondences,
+    threshold: float,
+    *,
+    sampler: str = "auto",
+    edge_length_ratio: float = 0.9,
+    confidence: float = 0.999,
+    max_iterations: int = 100_000,
+    time_budget: float | None = None,
+    graph_size: int = 2500,
+    uniform_iterations: int = 20_000,
+    seed: int | np.random.Generator | None = None,
+) -> RansacResult:
+    """Rigid ``T_target_source`` from feature correspondences by correspondence RANSAC.
+
+    ``source_points`` (N, 3) and ``target_points`` (M, 3) are the clouds the correspondences
+    index; an inlier is a correspondence with ``|R s + t - t_target| <= threshold``. ``sampler``:
+
+    * ``"auto"`` (default): uniform sampling with the edge-length test and SPRT for at most
+      ``uniform_iterations`` samples; if that does not reach the confidence bound (a low
+      inlier ratio), the compatibility-guided sampler takes over;
+    * ``"compatibility"``: sampling from the compatibility graph of the ``graph_size`` best
+      correspondences by quality;
+    * ``"prosac"`` (ordered by quality) or ``"uniform"``.
+
+    The result's ``inliers`` index ``correspondences``.
+    """
+    src = validate_points(source_points, (3,), "source_points")
+    tgt = validate_points(target_points, (3,), "target_points")
+    m = len(correspondences)
+    if m < 3:
+        msg = f"global registration needs at least 3 correspondences, got {m}"
+        raise InvalidInputError(msg)
+    if correspondences.source_idx.max() >= src.shape[0] or correspondences.target_idx.max() >= tgt.shape[0]:
+        msg = f"correspondences index past the clouds ({src.shape[0]} source, {tgt.shape[0]} target points)"
+        raise InvalidInputError(msg)
+    if sampler not in ("auto", "compatibility", "prosac", "uniform"):
+        msg = f"unknown sampler {sampler!r}; choose auto, compatibility, prosac or uniform"
+        raise InvalidInputError(msg)
+    rng = as_generator(seed)
+    cs = src[correspondences.source_idx]
+    ct = tgt[correspondences.target_idx]
+    model = RigidTransform(edge_ratio=edge_length_ratio)
+    arr = model.prepare(np.hstack([cs, ct]))
+
+    def run(smp: Any, iterations: int) -> RansacResult:
+        stopping = StoppingCriteria(confidence=confidence, max_iterations=iterations, time_budget=time_budget)
+        return run_prepared(arr, model, threshold, scorer="msac", sampler=smp, verifier="sprt",
+                            stopping=stopping, seed=rng)
+
+    first: RansacResult | None = None
+    if sampler == "uniform":
+        return run(UniformSampler(), max_iterations)
+    if sampler == "auto":
+        try:
+            first = run(UniformSampler(), min(uniform_iterations, max_iterations))
+        except NoConsensusError:  # nothing found yet: the graph sampler's turn
+            first = None
+        if first is not None and first.stop_reason is StopReason.CONFIDENCE:
+            return first
+    if sampler == "prosac":
+        return run(ProsacSampler(quality=correspondences.quality), max_iterations)
+    best = np.argsort(-np.asarray(correspondences.quality), kind="stable")[:graph_size]
+    graph = CompatibilitySampler(source_points=cs, target_points=ct, tolerance=2.0 * threshold,
+                                 candidates=np.sort(best))
+    try:
+        second = run(graph, max_iterations)
+    except (InvalidInputError, NoConsensusError):  # no compatible triple / no consensus in the graph
+        if first is not None:
+            return first
+        raise
+    if first is not None and first.score < second.score:
+        return first
+    return second

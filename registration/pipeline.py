@@ -1,0 +1,343 @@
+"""The registration pipeline: one call from two scans to a transform that says if it can be trusted.
+
+Preprocess -> voxel downsample -> normals -> FPFH -> matching -> correspondence RANSAC -> ICP ->
+validation. Each stage is also a public function (see :mod:`registration.preprocess`,
+:mod:`registration.features`, :mod:`registration.matching`,
+:mod:`registration.global_registration`, :mod:`registration.refine`); only this module reads
+the configuration.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import Field
+
+from .errors import InvalidInputError, NoConsensusError
+from .robust.models import validate_points
+from .settings import Settings
+
+__all__ = [
+    "RegistrationConfig",
+    "PreprocessConfig",
+    "FeatureConfig",
+    "MatchingConfig",
+    "GlobalConfig",
+    "RefineConfig",
+    "ValidationConfig",
+    "RegistrationResult",
+    "register",
+    "choose_voxel_size",
+]
+
+log = logging.getLogger(__name__)
+
+FloatArray = NDArray[np.float64]
+
+
+class PreprocessConfig(Settings):
+    min_range: float | None = Field(None, ge=0)  # metres from the sensor origin
+    max_range: float | None = Field(None, gt=0)
+    remove_ground: bool = False
+
+
+class FeatureConfig(Settings):
+    normal_radius: float = Field(2.0, gt=0)  # in voxel sizes
+    fpfh_radius: float = Field(5.0, gt=0)  # in voxel sizes
+    normal_max_nn: int = Field(30, ge=3)
+    fpfh_max_nn: int = Field(100, ge=3)
+
+
+class MatchingConfig(Settings):
+    mutual: bool = True
+    ratio: float | None = Field(None, gt=0, le=1)
+    top_k: int = Field(1, ge=1, le=10)
+    min_correspondences: int = Field(30, ge=3)  # fewer mutual matches: fall back to one-way
+
+
+class GlobalConfig(Settings):
+    sampler: Literal["auto", "compatibility", "prosac", "uniform"] = "auto"
+    threshold: float = Field(1.5, gt=0)  # inlier distance, in voxel sizes
+    edge_length_ratio: float = Field(0.9, ge=0, lt=1)
+    confidence: float = Field(0.999, gt=0, lt=1)
+    max_iterations: int = Field(100_000, ge=1)
+    time_budget: float | None = Field(None, gt=0)
+    max_correspondences: int = Field(8000, ge=3)  # the best by quality are kept
+    graph_size: int = Field(2500, ge=3)  # the best by quality form the compatibility graph
+    uniform_iterations: int = Field(20_000, ge=1)  # "auto": uniform sampling first, this long
+
+
+class RefineConfig(Settings):
+    method: Literal["point_to_plane", "gicp", "kiss", "none"] = "point_to_plane"
+    # ICP voxel sizes in voxel sizes, coarse to fine; 1.0 reuses the feature stage's clouds
+    levels: tuple[float, ...] = (1.0,)
+    distance: float = Field(2.0, gt=0)  # correspondence distance at the finest level, in its voxel sizes
+    max_iterations: int = Field(30, ge=1)
+
+
+class ValidationConfig(Settings):
+    """When a result is trusted: enough feature correspondences agree with the refined pose,
+    enough of the source overlaps the target, and ICP moved the global estimate only a little."""
+
+    min_inliers: int = Field(10, ge=3)
+    min_inlier_ratio: float = Field(0.005, ge=0, le=1)
+    min_fitness: float = Field(0.15, ge=0, le=1)
+    max_refine_rotation_deg: float = Field(10.0, gt=0)  # ICP may correct the global estimate this much
+
+
+class RegistrationConfig(Settings):
+    """Everything :func:`register` can be told. ``voxel_size`` (scan units) sets the scale of
+    every stage; None chooses it from the scans' extent and density."""
+
+    voxel_size: float | None = Field(None, gt=0)
+    voxel_points: int = Field(12_000, ge=100)  # without voxel_size: points left in the larger scan
+    seed: int | None = Field(0, ge=0)
+    preprocess: PreprocessConfig = PreprocessConfig()
+    features: FeatureConfig = FeatureConfig()
+    matching: MatchingConfig = MatchingConfig()
+    global_: GlobalConfig = Field(GlobalConfig(), alias="global")
+    refine: RefineConfig = RefineConfig()
+    validation: ValidationConfig = ValidationConfig()
+
+    model_config = Settings.model_config | {"populate_by_name": True}
+
+
+@dataclass(frozen=True, slots=True)
+class RegistrationResult:
+    """``transformation`` (4x4 ``T_target_source``) maps source points into the target frame.
+
+    ``fitness`` is the share of (downsampled) source points with a target point within the
+    final correspondence distance, ``inlier_rmse`` their RMS distance; ``num_correspondences``
+    the feature correspondences and ``num_inliers`` those the final transform explains (within
+    ICP's final correspondence distance);
+    ``success`` the validity test; ``information`` the 6x6 information matrix of the final
+    inliers; ``timings`` seconds per stage; ``diagnostics`` what each stage found.
+    """
+
+    transformation: FloatArray
+    fitness: float
+    inlier_rmse: float
+    num_correspondences: int
+    num_inliers: int
+    success: bool
+    information: FloatArray
+    timings: dict[str, float] = field(default_factory=dict)
+    diagnostics: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "transformation": np.asarray(self.transformation).tolist(),
+            "success": self.success,
+            "fitness": self.fitness,
+            "inlier_rmse": self.inlier_rmse,
+            "num_inliers": self.num_inliers,
+            "num_correspondences": self.num_correspondences,
+            "timings": dict(self.timings),
+        }
+
+
+def choose_voxel_size(source: FloatArray, target: FloatArray, *, points_wanted: int = 12_000) -> float:
+    """A voxel size that leaves about ``points_wanted`` points in the larger downsampled scan.
+
+    Surfaces scale as the square of the voxel size, so a few corrections of
+    ``v * sqrt(count / wanted)`` from a start at 1 % of the extent converge.
+    """
+    from .preprocess import voxel_downsample
+
+    big = source if source.shape[0] >= target.shape[0] else target
+    if big.shape[0] > 200_000:
+        big = big[:: big.shape[0] // 200_000 + 1]
+    extent = float(np.linalg.norm(np.percentile(big, 98, axis=0) - np.percentile(big, 2, axis=0)))
+    if extent <= 0:
+        msg = "the scans have no extent: all points coincide"
+        raise InvalidInputError(msg)
+    v = extent / 100.0
+    for _ in range(4):
+        count = voxel_downsample(big, v).shape[0]
+        v *= math.sqrt(count / points_wanted)
+    return float(v)
+
+
+def _rotation_deg(r: FloatArray) -> float:
+    return math.degrees(math.acos(float(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def register(source: Any, target: Any, config: RegistrationConfig | None = None, *,
+             init: Any = None) -> RegistrationResult:
+    """Register ``source`` (N, 3) to ``target`` (M, 3): find ``T_target_source`` from any pose.
+
+    ``init`` (4x4), if given, is a guess of ``T_target_source``: ICP runs from it first and its
+    result is kept if it validates; otherwise (and without ``init``) the global estimate runs.
+    Raises :class:`InvalidInputError` for unusable input; a registration that runs but finds no
+    trustworthy transform returns ``success=False`` with the reason in ``diagnostics``.
+    """
+    from .features import compute_fpfh, valid_feature_mask
+    from .global_registration import estimate_global_transform
+    from .matching import Correspondences, match_features
+    from .preprocess import crop_range, drop_nonfinite, estimate_normals, remove_ground, voxel_downsample
+    from .refine import evaluate_alignment, icp
+
+    cfg = config if config is not None else RegistrationConfig()
+    timings: dict[str, float] = {}
+    diag: dict[str, Any] = {}
+    t_all = time.perf_counter()
+
+    t0 = time.perf_counter()
+    clouds = []
+    for name, pts in (("source", source), ("target", target)):
+        arr = np.asarray(pts, dtype=np.float64) if not isinstance(pts, np.ndarray) else pts
+        if arr.ndim != 2 or arr.shape[-1] != 3:
+            msg = f"{name} must have shape (N, 3), got {arr.shape}"
+            raise InvalidInputError(msg)
+        arr, _ = drop_nonfinite(arr)
+        if cfg.preprocess.min_range is not None or cfg.preprocess.max_range is not None:
+            arr, _ = crop_range(arr, cfg.preprocess.min_range, cfg.preprocess.max_range)
+        if arr.shape[0] < 10:
+            msg = f"{name} has {arr.shape[0]} usable points, need at least 10"
+            raise InvalidInputError(msg)
+        clouds.append(validate_points(arr, (3,), name))
+    src, tgt = clouds
+    t_guess = None
+    if init is not None:
+        t_guess = np.array(init, dtype=np.float64)
+        if t_guess.shape != (4, 4) or not np.isfinite(t_guess).all():
+            msg = f"init must be a finite 4x4 matrix, got shape {t_guess.shape}"
+            raise InvalidInputError(msg)
+    voxel = cfg.voxel_size if cfg.voxel_size is not None else choose_voxel_size(src, tgt, points_wanted=cfg.voxel_points)
+    diag["voxel_size"] = voxel
+    src_d = voxel_downsample(src, voxel)
+    tgt_d = voxel_downsample(tgt, voxel)
+    if cfg.preprocess.remove_ground:
+        src_d, _, _ = remove_ground(src_d, voxel, seed=cfg.seed)
+        tgt_d, _, _ = remove_ground(tgt_d, voxel, seed=cfg.seed)
+    diag["points"] = {"source": int(src_d.shape[0]), "target": int(tgt_d.shape[0])}
+    timings["preprocess"] = time.perf_counter() - t0
+
+    # ICP on the feature stage's clouds (and normals) when no level is finer than the voxel size;
+    # otherwise every level downsamples the full scans.
+    on_features = min(cfg.refine.levels) >= 1.0
+    levels = tuple((0.0 if f == 1.0 else voxel * f) if on_features else voxel * f for f in cfg.refine.levels)
+    dist = cfg.refine.distance * voxel * cfg.refine.levels[-1]
+    val = cfg.validation
+    fcfg = cfg.features
+    normals: dict[str, FloatArray] = {}
+
+    def normals_of(name: str, pts: FloatArray) -> FloatArray:
+        # Oriented towards the cloud's own centroid, which moves with the cloud: the features
+        # (FPFH depends on the normals' signs) are then the same from any starting pose.
+        if name not in normals:
+            normals[name] = estimate_normals(pts, fcfg.normal_radius * voxel, fcfg.normal_max_nn,
+                                             orient_towards=pts.mean(axis=0))
+        return normals[name]
+
+    def refine_from(t_init: FloatArray) -> tuple[FloatArray, float, float, int, FloatArray]:
+        if cfg.refine.method == "none":
+            fit, rmse, ncorr, info = evaluate_alignment(src_d, tgt_d, t_init, dist)
+            return t_init, fit, rmse, ncorr, info
+        res = icp(src_d if on_features else src, tgt_d if on_features else tgt, t_init,
+                  voxel_sizes=levels, max_correspondence_distance=dist, method=cfg.refine.method,
+                  max_iterations=cfg.refine.max_iterations,
+                  source_normals=normals_of("source", src_d) if on_features else None,
+                  target_normals=normals_of("target", tgt_d) if on_features else None)
+        diag["icp"] = {"iterations": list(res.iterations), "history": [list(h) for h in res.history]}
+        return np.array(res.transformation), res.fitness, res.inlier_rmse, res.num_correspondences, np.array(res.information)
+
+    if t_guess is not None:  # the fast path: ICP from the caller's guess
+        t0 = time.perf_counter()
+        t_ref, fit, rmse, ncorr, info = refine_from(t_guess)
+        timings["refine"] = time.perf_counter() - t0
+        if fit >= val.min_fitness:
+            diag["path"] = "init"
+            timings["total"] = time.perf_counter() - t_all
+            return _result(t_ref, fit, rmse, 0, 0, True, info, timings, diag)
+        diag["init_rejected"] = {"fitness": fit}
+
+    t0 = time.perf_counter()
+    f_src = compute_fpfh(src_d, normals_of("source", src_d), fcfg.fpfh_radius * voxel, fcfg.fpfh_max_nn)
+    f_tgt = compute_fpfh(tgt_d, normals_of("target", tgt_d), fcfg.fpfh_radius * voxel, fcfg.fpfh_max_nn)
+    timings["features"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    mcfg = cfg.matching
+    # Points with no neighbour within the FPFH radius have all-zero features, which match each
+    # other perfectly and mean nothing: they do not take part.
+    v_src = np.flatnonzero(valid_feature_mask(f_src))
+    v_tgt = np.flatnonzero(valid_feature_mask(f_tgt))
+    diag["features"] = {"source": int(v_src.size), "target": int(v_tgt.size)}
+    if v_src.size < 3 or v_tgt.size < 3:
+        timings["matching"] = time.perf_counter() - t0
+        timings["total"] = time.perf_counter() - t_all
+        diag["failure"] = f"features: {v_src.size} source / {v_tgt.size} target points have any neighbours"
+        return _result(np.eye(4), 0.0, 0.0, 0, 0, False, np.zeros((6, 6)), timings, diag)
+
+    def match(mutual: bool) -> Correspondences:
+        c = match_features(f_src[v_src], f_tgt[v_tgt], mutual=mutual, ratio=mcfg.ratio, top_k=mcfg.top_k)
+        return Correspondences(v_src[c.source_idx], v_tgt[c.target_idx], c.distance, c.quality)
+
+    corr = match(mcfg.mutual)
+    if mcfg.mutual and len(corr) < mcfg.min_correspondences:
+        diag["mutual_matches"] = len(corr)
+        corr = match(False)
+    gcfg = cfg.global_
+    if len(corr) > gcfg.max_correspondences:
+        keep = np.sort(np.argsort(-corr.quality, kind="stable")[: gcfg.max_correspondences])
+        corr = Correspondences(corr.source_idx[keep], corr.target_idx[keep], corr.distance[keep], corr.quality[keep])
+    timings["matching"] = time.perf_counter() - t0
+    n_corr = len(corr)
+
+    t0 = time.perf_counter()
+    thr = gcfg.threshold * voxel
+    try:
+        glob = estimate_global_transform(src_d, tgt_d, corr, thr, sampler=gcfg.sampler,
+                                         edge_length_ratio=gcfg.edge_length_ratio, confidence=gcfg.confidence,
+                                         max_iterations=gcfg.max_iterations, time_budget=gcfg.time_budget,
+                                         graph_size=gcfg.graph_size, uniform_iterations=gcfg.uniform_iterations,
+                                         seed=cfg.seed)
+    except (NoConsensusError, InvalidInputError) as exc:
+        timings["global"] = time.perf_counter() - t0
+        timings["total"] = time.perf_counter() - t_all
+        diag["failure"] = f"global estimation: {exc}"
+        return _result(np.eye(4), 0.0, 0.0, n_corr, 0, False, np.zeros((6, 6)), timings, diag)
+    timings["global"] = time.perf_counter() - t0
+    t_glob = np.array(glob.transformation)
+    diag["global"] = glob.summary()
+
+    t0 = time.perf_counter()
+    t_ref, fit, rmse, ncorr, info = refine_from(t_glob)
+    timings["refine"] = timings.get("refine", 0.0) + time.perf_counter() - t0
+    timings["total"] = time.perf_counter() - t_all
+
+    # Validation: the refined pose must be supported by the feature correspondences (counted
+    # again under it: a ground plane alone gives two unrelated LiDAR scans a fitness of 0.35,
+    # but no correspondences), overlap the target, and keep the global estimate's rotation
+    # (ICP may correct a rough estimate's translation by many voxels on a small overlap).
+    moved = src_d[corr.source_idx] @ t_ref[:3, :3].T + t_ref[:3, 3]
+    final_inliers = int((np.linalg.norm(moved - tgt_d[corr.target_idx], axis=1) <= dist).sum())
+    delta = np.linalg.inv(t_glob) @ t_ref
+    checks = {
+        "inliers": final_inliers >= val.min_inliers,
+        "inlier_ratio": final_inliers >= val.min_inlier_ratio * n_corr,
+        "fitness": fit >= val.min_fitness,
+        "refine_rotation": _rotation_deg(delta[:3, :3]) <= val.max_refine_rotation_deg,
+    }
+    diag["checks"] = checks
+    diag["global_inliers"] = glob.num_inliers
+    ok = all(checks.values())
+    if not ok:
+        diag["failure"] = "validation: " + ", ".join(k for k, v in checks.items() if not v)
+    return _result(t_ref, fit, rmse, n_corr, final_inliers, ok, info, timings, diag)
+
+
+def _result(t: FloatArray, fit: float, rmse: float, n_corr: int, n_inl: int, ok: bool, info: FloatArray,
+            timings: dict[str, float], diag: dict[str, Any]) -> RegistrationResult:
+    t = np.array(t, dtype=np.float64)
+    t.flags.writeable = False
+    info = np.array(info, dtype=np.float64)
+    info.flags.writeable = False
+    return RegistrationResult(t, float(fit), float(rmse), int(n_corr), int(n_inl), bool(ok), info, timings, diag)

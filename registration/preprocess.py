@@ -1,0 +1,280 @@
+"""Preparing a scan for registration: drop bad points, crop by range, voxelize, normals, ground.
+
+Every function takes (N, 3) float64 points in the sensor frame (the sensor at the origin, z up
+for LiDAR) and returns points in the same frame. Outputs are deterministic for the same input.
+
+Timings that chose the implementations (KITTI seq 00 frame 0, 124,668 points, 2 cores shared
+with other work, open3d 0.20, numpy 2.4; best of 7, whole call including input checks):
+
+==========  ================================  ==========================  ===============
+voxel size  numpy (this module, sorted keys)  open3d legacy (hash order)  open3d tensor
+==========  ================================  ==========================  ===============
+0.30 m      16-18 ms (20,397 voxels)          8-11 ms (20,524 voxels)     67 ms
+0.10 m      19-20 ms (60,152 voxels)          18-26 ms                    115 ms
+0.05 m      18-20 ms (91,767 voxels)          33-53 ms                    156 ms
+==========  ================================  ==========================  ===============
+
+:func:`voxel_downsample` uses numpy although open3d's legacy filter is about 8 ms faster at
+0.3 m: that is about 2 % of the feature stage (FPFH alone takes about 0.4 s), numpy is as fast
+or faster from 0.1 m down, and it anchors the grid at the origin (open3d anchors it at the
+cloud's bounding box, so two scans of one place get different grids) and returns voxels in a
+documented order (open3d's is hash-map order, which would need a sort on top).
+:func:`estimate_normals` uses open3d's tensor API: 35 ms against 45-50 ms for the legacy call
+on the 20,397 points above (radius 0.9 m, max_nn 30); both give the same normals up to sign.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .errors import InvalidInputError
+from .fitting import fit_plane
+from .robust.models import validate_points
+
+__all__ = [
+    "drop_nonfinite",
+    "crop_range",
+    "voxel_downsample",
+    "estimate_normals",
+    "remove_ground",
+]
+
+log = logging.getLogger(__name__)
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+Seed = int | np.random.Generator | None
+
+# Voxel keys are computed in float64 and cast to int64; beyond 2**52 voxels from the origin
+# floor() no longer separates neighbouring voxels.
+_MAX_VOXEL_KEY = 2.0**52
+
+
+def _nonempty(points: Any, what: str = "points") -> FloatArray:
+    """``points`` validated as finite (N, 3) float64 with N >= 1."""
+    arr = validate_points(points, (3,), what)
+    if arr.shape[0] == 0:
+        msg = f"{what} is empty (0 rows); need at least 1 point"
+        raise InvalidInputError(msg)
+    return arr
+
+
+def _at_least(arr: FloatArray, n: int, stage: str, what: str = "points") -> None:
+    if arr.shape[0] < n:
+        msg = f"{stage} needs at least {n} {what}, got {arr.shape[0]}"
+        raise InvalidInputError(msg)
+
+
+def _positive(value: Any, name: str) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        msg = f"{name} must be a number, got {type(value).__name__}"
+        raise InvalidInputError(msg) from None
+    if not math.isfinite(v) or v <= 0.0:
+        msg = f"{name} must be positive and finite, got {v}"
+        raise InvalidInputError(msg)
+    return v
+
+
+def _count(value: Any, name: str, minimum: int = 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        msg = f"{name} must be an integer >= {minimum}, got {value!r}"
+        raise InvalidInputError(msg)
+    return int(value)
+
+
+def drop_nonfinite(points: Any) -> tuple[FloatArray, BoolArray]:
+    """Remove rows of (N, 3) ``points`` holding NaN or inf.
+
+    Returns ``(kept_points, kept_mask)``: (K, 3) float64 points in the input frame and order, and
+    the (N,) mask of kept rows. All rows may be dropped (then a warning is logged). Raises
+    :class:`InvalidInputError` for a wrong shape or an empty input.
+    """
+    try:
+        arr = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        msg = f"points must be a numeric array, got {type(points).__name__}: {exc}"
+        raise InvalidInputError(msg) from None
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        msg = f"points must have shape (N, 3), got {arr.shape}"
+        raise InvalidInputError(msg)
+    if arr.shape[0] == 0:
+        msg = "points is empty (0 rows); need at least 1 point"
+        raise InvalidInputError(msg)
+    mask = np.isfinite(arr).all(axis=1)
+    kept = int(mask.sum())
+    if kept == 0:
+        log.warning("drop_nonfinite: all %d points have NaN or inf coordinates", arr.shape[0])
+    elif kept < arr.shape[0]:
+        log.debug("drop_nonfinite: dropped %d of %d points", arr.shape[0] - kept, arr.shape[0])
+    return np.ascontiguousarray(arr[mask]), mask
+
+
+def crop_range(
+    points: Any, min_range: float | None = None, max_range: float | None = None
+) -> tuple[FloatArray, BoolArray]:
+    """Keep the points of (N, 3) ``points`` whose distance from the sensor origin ``(0, 0, 0)``
+    lies in ``[min_range, max_range]`` (either bound may be None: unbounded).
+
+    Returns ``(kept_points, kept_mask)`` in the input frame and order. ``min_range`` removes the
+    returns from the vehicle itself, ``max_range`` the sparse far field. Raises
+    :class:`InvalidInputError` for an empty or non-finite input, a negative or non-finite bound,
+    or ``min_range >= max_range``.
+    """
+    arr = _nonempty(points)
+    lo = None if min_range is None else float(min_range)
+    hi = None if max_range is None else float(max_range)
+    if lo is not None and (not math.isfinite(lo) or lo < 0.0):
+        msg = f"min_range must be finite and >= 0, got {lo}"
+        raise InvalidInputError(msg)
+    if hi is not None and (not math.isfinite(hi) or hi <= 0.0):
+        msg = f"max_range must be positive and finite, got {hi}"
+        raise InvalidInputError(msg)
+    if lo is not None and hi is not None and lo >= hi:
+        msg = f"min_range ({lo}) must be less than max_range ({hi})"
+        raise InvalidInputError(msg)
+    r = np.linalg.norm(arr, axis=1)
+    mask = np.ones(arr.shape[0], dtype=bool)
+    if lo is not None:
+        mask &= r >= lo
+    if hi is not None:
+        mask &= r <= hi
+    if not mask.any():
+        log.warning("crop_range: no point of %d lies in [%s, %s] m", arr.shape[0], lo, hi)
+    return np.ascontiguousarray(arr[mask]), mask
+
+
+def voxel_downsample(points: Any, voxel_size: float) -> FloatArray:
+    """One point per occupied voxel of a grid of cubes of side ``voxel_size`` anchored at the
+    origin: the centroid of the voxel's points.
+
+    ``points`` is (N, 3); the voxel of a point ``p`` is ``floor(p / voxel_size)``. Returns (V, 3)
+    float64 centroids in the input frame, sorted by voxel key (x key, then y, then z), so the
+    output depends only on the set of input points and their order within each voxel.
+    Raises :class:`InvalidInputError` for an empty or non-finite input, or a non-positive or
+    non-finite ``voxel_size`` (or one so small that voxel keys overflow).
+    """
+    arr = _nonempty(points)
+    size = _positive(voxel_size, "voxel_size")
+    scaled = arr / size
+    reach = float(np.abs(scaled).max())
+    if not reach < _MAX_VOXEL_KEY:
+        msg = (f"voxel_size {size} is too small for points reaching {float(np.abs(arr).max())}: "
+               f"voxel keys up to {reach:.3g} exceed {_MAX_VOXEL_KEY:.3g}")
+        raise InvalidInputError(msg)
+    # per-axis rows (3, N), contiguous: about 3x faster than working on the columns of (N, 3)
+    keys = np.ascontiguousarray(np.floor(scaled.T))
+    keys -= keys.min(axis=1, keepdims=True)
+    extent = keys.max(axis=1) + 1.0
+    ik = keys.astype(np.int64)
+    if float(extent[0]) * float(extent[1]) * float(extent[2]) < 2.0**62:
+        # one int64 per voxel whose order is the lexicographic order of (kx, ky, kz)
+        ex = extent.astype(np.int64)
+        linear = (ik[0] * ex[1] + ik[1]) * ex[2] + ik[2]
+        order = np.argsort(linear, kind="stable")
+        sorted_keys = linear[order]
+        starts = np.flatnonzero(np.r_[True, sorted_keys[1:] != sorted_keys[:-1]])
+    else:  # a huge sparse grid: sort on the three keys
+        order = np.lexsort((ik[2], ik[1], ik[0]))
+        k = ik[:, order]
+        starts = np.flatnonzero(np.r_[True, (k[:, 1:] != k[:, :-1]).any(axis=0)])
+    sums = np.add.reduceat(arr[order], starts, axis=0)
+    counts = np.diff(np.r_[starts, arr.shape[0]])
+    out = sums / counts[:, None]
+    log.debug("voxel_downsample: %d points -> %d voxels of %g", arr.shape[0], out.shape[0], size)
+    return np.ascontiguousarray(out)
+
+
+def estimate_normals(
+    points: Any,
+    radius: float,
+    max_nn: int = 30,
+    orient_towards: Any = (0.0, 0.0, 0.0),
+) -> FloatArray:
+    """Unit normals of (N, 3) ``points`` from the covariance of their neighbourhoods.
+
+    Neighbours are found by open3d's hybrid search: at most ``max_nn`` nearest points within
+    ``radius`` (point included). ``orient_towards`` is a (3,) viewpoint in the points' frame,
+    by default the sensor origin: each normal is flipped to point towards it (``n . (o - p) >=
+    0``), which makes the normals of a LiDAR scan consistent. With ``orient_towards=None`` the
+    sign is whatever the eigen-solver gives. Returns (N, 3) float64 unit normals in the
+    points' frame. A point with fewer than 3 neighbours has no defined normal; open3d gives it
+    ``(0, 0, 1)`` (then oriented).
+
+    Deterministic: each normal depends only on its own neighbourhood, so open3d's threads do
+    not change the result. Raises :class:`InvalidInputError` for fewer than 3 points, a
+    non-positive or non-finite ``radius``, ``max_nn < 3`` or a bad ``orient_towards``.
+    """
+    import open3d as o3d
+
+    arr = _nonempty(points)
+    _at_least(arr, 3, "estimate_normals")
+    rad = _positive(radius, "radius")
+    nn = _count(max_nn, "max_nn", minimum=3)
+    view = None
+    if orient_towards is not None:
+        view = np.asarray(orient_towards, dtype=np.float64)
+        if view.shape != (3,) or not np.isfinite(view).all():
+            msg = f"orient_towards must be a finite (3,) point or None, got shape {view.shape}"
+            raise InvalidInputError(msg)
+    cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(arr))
+    cloud.estimate_normals(max_nn=nn, radius=rad)
+    normals = np.array(cloud.point.normals.numpy(), dtype=np.float64)
+    if view is not None:
+        flip = np.einsum("ij,ij->i", normals, view - arr) < 0.0
+        normals[flip] *= -1.0
+    return np.ascontiguousarray(normals)
+
+
+def remove_ground(
+    points: Any,
+    threshold: float,
+    *,
+    max_tilt_deg: float = 20.0,
+    seed: Seed = None,
+) -> tuple[FloatArray, BoolArray, FloatArray | None]:
+    """Remove the ground: the dominant plane of (N, 3) ``points``, if it is near-horizontal.
+
+    The dominant plane is found by :func:`registration.fit_plane` (MSAC, ``threshold`` as the
+    inlier distance, randomness from ``seed``). It is accepted as ground if its normal is within
+    ``max_tilt_deg`` of the z axis (z up, as in a LiDAR frame). Ground points are those within
+    ``threshold`` of the accepted plane.
+
+    Returns ``(kept_points, ground_mask, plane)``: the (K, 3) non-ground points in the input
+    frame and order, the (N,) mask of ground points, and the plane ``(a, b, c, d)`` with unit
+    normal pointing up (``c > 0``), ``a x + b y + c z + d = 0``. When the dominant plane is
+    tilted more (a wall larger than the visible ground, a scan not in a z-up frame), nothing is
+    removed: ``kept_points`` is all the points, the mask is all False and ``plane`` is None
+    (logged at INFO). Crop the scan first if walls may dominate it.
+
+    Raises :class:`InvalidInputError` for fewer than 3 points, a non-positive or non-finite
+    ``threshold`` or ``max_tilt_deg`` outside [0, 90]; the fit's own errors (e.g.
+    :class:`~registration.DegenerateDataError` for collinear points) pass through.
+    """
+    arr = _nonempty(points)
+    _at_least(arr, 3, "remove_ground")
+    thr = _positive(threshold, "threshold")
+    tilt_max = float(max_tilt_deg)
+    if not 0.0 <= tilt_max <= 90.0:
+        msg = f"max_tilt_deg must be in [0, 90], got {tilt_max}"
+        raise InvalidInputError(msg)
+    result = fit_plane(arr, thr, seed=seed)
+    plane = np.array(result.model, dtype=np.float64)
+    plane /= np.linalg.norm(plane[:3])
+    if plane[2] < 0.0:
+        plane = -plane
+    tilt = math.degrees(math.acos(min(1.0, float(plane[2]))))
+    if tilt > tilt_max:
+        log.info("remove_ground: dominant plane %s is tilted %.1f deg (> %.1f): no ground removed",
+                 np.round(plane, 4).tolist(), tilt, tilt_max)
+        return arr.copy(), np.zeros(arr.shape[0], dtype=bool), None
+    ground = np.abs(arr @ plane[:3] + plane[3]) <= thr
+    log.debug("remove_ground: plane tilted %.2f deg, %d of %d points are ground",
+              tilt, int(ground.sum()), arr.shape[0])
+    return np.ascontiguousarray(arr[~ground]), ground, plane

@@ -1,0 +1,175 @@
+"""Refinement: ICP from a global estimate, coarse to fine.
+
+* ``point_to_plane`` (default) and ``gicp`` (generalized ICP) through Open3D, with a robust
+  Tukey kernel;
+* ``kiss``: KISS-ICP's voxel-hash-map registration (``kiss_icp.registration``), which only
+  returns a pose; fitness and RMSE are then measured here the same way.
+
+Each level of the schedule downsamples both clouds at its voxel size and matches within
+``max_correspondence_distance`` scaled to that level.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .errors import InvalidInputError
+from .robust.models import validate_points
+
+__all__ = ["IcpResult", "icp", "evaluate_alignment"]
+
+log = logging.getLogger(__name__)
+
+FloatArray = NDArray[np.float64]
+IcpMethod = Literal["point_to_plane", "gicp", "kiss"]
+
+
+@dataclass(frozen=True, slots=True)
+class IcpResult:
+    """``transformation`` (4x4 ``T_target_source``) and Open3D's measures of the final fit:
+    ``fitness`` (share of source points with a target point within the distance),
+    ``inlier_rmse``, ``num_correspondences``, ``information`` (6x6), iterations per level."""
+
+    transformation: FloatArray
+    fitness: float
+    inlier_rmse: float
+    num_correspondences: int
+    information: FloatArray
+    iterations: tuple[int, ...]
+    history: tuple[tuple[float, float], ...]  # (fitness, inlier_rmse) after each level
+
+
+def _cloud(points: FloatArray, normals: FloatArray | None = None) -> Any:
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    if normals is not None:
+        pc.normals = o3d.utility.Vector3dVector(normals)
+    return pc
+
+
+def evaluate_alignment(source: Any, target: Any, transformation: FloatArray,
+                       max_correspondence_distance: float) -> tuple[float, float, int, FloatArray]:
+    """(fitness, inlier_rmse, correspondences, 6x6 information) of a pose on two clouds."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    src = source if not isinstance(source, np.ndarray) else _cloud(source)
+    tgt = target if not isinstance(target, np.ndarray) else _cloud(target)
+    ev = reg.evaluate_registration(src, tgt, max_correspondence_distance, transformation)
+    info = np.asarray(reg.get_information_matrix_from_point_clouds(
+        src, tgt, max_correspondence_distance, transformation), dtype=np.float64)
+    return float(ev.fitness), float(ev.inlier_rmse), int(len(ev.correspondence_set)), info
+
+
+def _check_pose(init: Any) -> FloatArray:
+    t = np.eye(4) if init is None else np.array(init, dtype=np.float64)
+    if t.shape != (4, 4) or not np.isfinite(t).all():
+        msg = f"init must be a finite 4x4 matrix, got shape {t.shape}"
+        raise InvalidInputError(msg)
+    return t
+
+
+def _icp_step(s_pc: Any, t_pc: Any, t: FloatArray, dist: float, voxel: float, method: str,
+              max_iterations: int, robust_kernel: bool) -> tuple[FloatArray, int]:
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    if method == "kiss":
+        return _kiss_align(np.asarray(s_pc.points), np.asarray(t_pc.points), t, voxel, dist), -1
+    criteria = reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=max_iterations)
+    loss = reg.TukeyLoss(k=dist) if robust_kernel else reg.L2Loss()
+    for pc in (s_pc, t_pc):
+        if not pc.has_normals():
+            pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * voxel, max_nn=30))
+    if method == "gicp":
+        res = reg.registration_generalized_icp(s_pc, t_pc, dist, t, reg.TransformationEstimationForGeneralizedICP(loss),
+                                               criteria)
+    elif method == "point_to_plane":
+        res = reg.registration_icp(s_pc, t_pc, dist, t, reg.TransformationEstimationPointToPlane(loss), criteria)
+    else:
+        msg = f"unknown ICP method {method!r}; choose point_to_plane, gicp or kiss"
+        raise InvalidInputError(msg)
+    return np.asarray(res.transformation, dtype=np.float64), int(getattr(res, "num_iteration", -1))
+
+
+def icp(
+    source_points: Any,
+    target_points: Any,
+    init: Any = None,
+    *,
+    voxel_sizes: tuple[float, ...],
+    max_correspondence_distance: float,
+    method: IcpMethod = "point_to_plane",
+    max_iterations: int = 30,
+    robust_kernel: bool = True,
+    source_normals: Any = None,
+    target_normals: Any = None,
+) -> IcpResult:
+    """Refine ``init`` (4x4 ``T_target_source``, identity if None) by ICP, coarse to fine.
+
+    ``voxel_sizes`` is the schedule (largest first); at level ``k`` the clouds are downsampled
+    at ``voxel_sizes[k]`` and the correspondence distance is
+    ``max_correspondence_distance * voxel_sizes[k] / voxel_sizes[-1]``. A level of size 0 uses
+    the clouds as given, with ``source_normals``/``target_normals`` (N, 3) when supplied (the
+    pipeline passes the clouds and normals its features were computed on, so nothing is
+    computed twice). The final measures are taken at the last level.
+    """
+    src = validate_points(source_points, (3,), "source_points")
+    tgt = validate_points(target_points, (3,), "target_points")
+    t = _check_pose(init)
+    if not voxel_sizes or any(not math.isfinite(v) or v < 0 for v in voxel_sizes):
+        msg = f"voxel_sizes must be non-negative, got {voxel_sizes}"
+        raise InvalidInputError(msg)
+    if not math.isfinite(max_correspondence_distance) or max_correspondence_distance <= 0:
+        msg = f"max_correspondence_distance must be positive, got {max_correspondence_distance}"
+        raise InvalidInputError(msg)
+    finest = voxel_sizes[-1] or 1.0
+    iterations: list[int] = []
+    history: list[tuple[float, float]] = []
+    s_pc = t_pc = None
+    for v in voxel_sizes:
+        dist = max_correspondence_distance * (v or finest) / finest
+        if v == 0:
+            s_pc = _cloud(src, None if source_normals is None else validate_points(source_normals, (3,), "normals"))
+            t_pc = _cloud(tgt, None if target_normals is None else validate_points(target_normals, (3,), "normals"))
+        else:
+            s_pc = _cloud(src).voxel_down_sample(v)
+            t_pc = _cloud(tgt).voxel_down_sample(v)
+        if len(s_pc.points) < 3 or len(t_pc.points) < 3:
+            msg = f"ICP at voxel {v}: only {len(s_pc.points)} source / {len(t_pc.points)} target points left"
+            raise InvalidInputError(msg)
+        t, its = _icp_step(s_pc, t_pc, t, dist, v or dist / 2.0, method, max_iterations, robust_kernel)
+        iterations.append(its)
+        if len(voxel_sizes) > 1:
+            fit, rmse, _, _ = evaluate_alignment(s_pc, t_pc, t, dist)
+            history.append((fit, rmse))
+            log.debug("ICP level voxel %.4g: fitness %.3f rmse %.4g", v, fit, rmse)
+    fitness, rmse, ncorr, info = evaluate_alignment(s_pc, t_pc, t, max_correspondence_distance)
+    if not history:
+        history.append((fitness, rmse))
+    t.flags.writeable = False
+    info.flags.writeable = False
+    return IcpResult(t, fitness, rmse, ncorr, info, tuple(iterations), tuple(history))
+
+
+def _kiss_align(src: FloatArray, tgt: FloatArray, init: FloatArray, voxel: float, dist: float) -> FloatArray:
+    from kiss_icp.config import load_config
+    from kiss_icp.mapping import VoxelHashMap
+    from kiss_icp.registration import Registration
+
+    cfg = load_config(None)
+    vmap = VoxelHashMap(voxel_size=voxel, max_distance=1e9, max_points_per_voxel=cfg.mapping.max_points_per_voxel)
+    vmap.add_points(tgt)
+    reg = Registration(max_num_iteration=cfg.registration.max_num_iterations,
+                       convergence_criterion=cfg.registration.convergence_criterion,
+                       max_num_threads=cfg.registration.max_num_threads)
+    pose = reg.align_points_to_map(points=src, voxel_map=vmap, initial_guess=init,
+                                   max_correspondance_distance=dist, kernel=dist / 3.0)
+    return np.asarray(pose, dtype=np.float64)

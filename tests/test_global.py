@@ -1,0 +1,106 @@
+"""Global estimation on correspondences: the compatibility graph and sampler, and correspondence
+RANSAC at inlier ratios where uniform sampling is hopeless."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from registration import InvalidInputError, NoConsensusError, synthetic
+from registration.global_registration import (
+    CompatibilitySampler,
+    compatibility_graph,
+    estimate_global_transform,
+)
+from registration.matching import Correspondences
+
+from .conftest import assert_pose_close
+
+
+def _corr(n: int) -> Correspondences:
+    idx = np.arange(n, dtype=np.int64)
+    return Correspondences(idx, idx, np.zeros(n), np.zeros(n))
+
+
+def test_compatibility_graph_matches_brute_force() -> None:
+    s = synthetic.correspondences(300, 0.7, 0.01, seed=1)
+    src, tgt = s.data[:, :3], s.data[:, 3:]
+    indptr, indices = compatibility_graph(src, tgt, 0.05)
+    ds = np.linalg.norm(src[:, None] - src[None], axis=2)
+    dt = np.linalg.norm(tgt[:, None] - tgt[None], axis=2)
+    want = (np.abs(ds - dt) <= 0.05) & ~np.eye(300, dtype=bool)
+    for i in range(300):
+        np.testing.assert_array_equal(indices[indptr[i]:indptr[i + 1]], np.flatnonzero(want[i]))
+    # inliers are compatible with (nearly) all other inliers
+    inl = np.flatnonzero(s.inlier_mask)
+    deg_in = want[np.ix_(inl, inl)].sum(axis=1)
+    assert np.median(deg_in) >= len(inl) - 2
+
+
+def test_compatibility_sampler_draws_compatible_triples() -> None:
+    s = synthetic.correspondences(2000, 0.95, 0.01, seed=2)
+    smp = CompatibilitySampler(source_points=s.data[:, :3], target_points=s.data[:, 3:], tolerance=0.05)
+    run = smp.start(2000, 3, np.random.default_rng(0))
+    rows = run.draw(5000)
+    indptr, indices = compatibility_graph(s.data[:, :3], s.data[:, 3:], 0.05)
+    adj = {i: set(indices[indptr[i]:indptr[i + 1]].tolist()) for i in range(2000)}
+    ok = [r[1] in adj[r[0]] and r[2] in adj[r[0]] and r[2] in adj[r[1]] for r in rows.tolist()]
+    assert np.mean(ok) > 0.95
+    all_in = s.inlier_mask[rows].all(axis=1).mean()
+    assert all_in > 100 * 0.05**3  # far above uniform sampling's odds
+    # its stopping bound uses its own odds: far fewer draws than uniform sampling needs
+    bound = run.stopping_bound(s.inlier_mask, 0.999)
+    assert bound is not None and bound < 2000
+
+
+@pytest.mark.parametrize("ratio", [0.05, 0.01])
+def test_global_estimate_at_low_inlier_ratios(ratio: float) -> None:
+    n = 4000
+    s = synthetic.correspondences(n, 1.0 - ratio, 0.01, extent=20.0, seed=3)
+    r = estimate_global_transform(s.data[:, :3], s.data[:, 3:], _corr(n), 0.04, seed=4, sampler="compatibility",
+                                  graph_size=n)
+    assert_pose_close(r.transformation, s.model, rot_deg=0.5, trans=0.03)
+    assert r.num_inliers >= 0.9 * s.inlier_mask.sum()
+    if ratio == 0.01:
+        # 20,000 uniform samples rarely hold three of the 40 inliers: the graph makes the difference
+        assert r.num_iterations < 20_000
+        try:
+            uniform = estimate_global_transform(s.data[:, :3], s.data[:, 3:], _corr(n), 0.04, seed=4,
+                                                sampler="uniform", max_iterations=20_000)
+        except NoConsensusError:
+            return
+        assert uniform.num_inliers < 0.5 * r.num_inliers
+
+
+def test_auto_sampler_falls_back_to_the_graph_when_uniform_sampling_cannot_finish() -> None:
+    n = 3000
+    easy = synthetic.correspondences(n, 0.7, 0.01, seed=6)
+    r = estimate_global_transform(easy.data[:, :3], easy.data[:, 3:], _corr(n), 0.04, seed=1)
+    assert r.sampler == "UniformSampler" and r.stop_reason.value == "confidence"
+    hard = synthetic.correspondences(n, 0.99, 0.01, extent=20.0, seed=7)
+    r = estimate_global_transform(hard.data[:, :3], hard.data[:, 3:], _corr(n), 0.04, seed=1, graph_size=n)
+    assert r.sampler == "CompatibilitySampler"
+    assert_pose_close(r.transformation, hard.model, rot_deg=0.5, trans=0.03)
+
+
+def test_graph_on_the_best_candidates_scores_all_correspondences() -> None:
+    n = 3000
+    s = synthetic.correspondences(n, 0.98, 0.01, extent=20.0, seed=8)
+    quality = np.where(s.inlier_mask, 1.0, 0.0) + np.random.default_rng(0).random(n)  # inliers rank high
+    corr = Correspondences(np.arange(n), np.arange(n), np.zeros(n), quality)
+    r = estimate_global_transform(s.data[:, :3], s.data[:, 3:], corr, 0.04, seed=2, sampler="compatibility",
+                                  graph_size=500)
+    assert_pose_close(r.transformation, s.model, rot_deg=0.5, trans=0.03)
+    assert r.num_inliers >= 0.95 * s.inlier_mask.sum()  # inliers outside the graph are counted too
+
+
+def test_global_estimate_errors() -> None:
+    s = synthetic.correspondences(100, 0.5, 0.01, seed=5)
+    with pytest.raises(InvalidInputError, match=r"at least 3 correspondences, got 2"):
+        estimate_global_transform(s.data[:, :3], s.data[:, 3:], _corr(2), 0.04)
+    with pytest.raises(InvalidInputError, match=r"index past the clouds"):
+        estimate_global_transform(s.data[:50, :3], s.data[:, 3:], _corr(100), 0.04)
+    with pytest.raises(InvalidInputError, match=r"unknown sampler 'magic'"):
+        estimate_global_transform(s.data[:, :3], s.data[:, 3:], _corr(100), 0.04, sampler="magic")
+    with pytest.raises(InvalidInputError, match=r"tolerance must be positive"):
+        compatibility_graph(s.data[:, :3], s.data[:, 3:], 0.0)

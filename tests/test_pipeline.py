@@ -1,0 +1,186 @@
+"""The registration pipeline end to end: real pairs from any starting pose, harder variants,
+pairs that do not overlap, synthetic scenes (which run everywhere) and bad input."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import zlib
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from registration import InvalidInputError, RegistrationConfig, register, synthetic
+from registration.io import read_points, write_points
+from registration.pairs import SHARED_PAIRS, Pair, displaced, load_shared_pair
+from registration.poses import read_pose, write_pose
+
+from .conftest import rotation_error_deg
+
+
+def _errors(t_est: np.ndarray, t_true: np.ndarray) -> tuple[float, float]:
+    return rotation_error_deg(t_est[:3, :3], t_true[:3, :3]), float(np.linalg.norm(t_est[:3, 3] - t_true[:3, 3]))
+
+
+def _check(pair: Pair, source: np.ndarray, t_true: np.ndarray, **cfg: object) -> None:
+    res = register(source, pair.target, RegistrationConfig(**cfg))
+    re, te = _errors(np.asarray(res.transformation), t_true)
+    assert res.success, (pair.name, res.diagnostics)
+    assert re < pair.rot_tol_deg and te < pair.trans_tol, (pair.name, re, te, res.diagnostics)
+    assert res.transformation.shape == (4, 4) and res.information.shape == (6, 6)
+    assert set(res.timings) >= {"preprocess", "features", "matching", "global", "refine", "total"}
+
+
+def _scene_pair(seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    scene = synthetic.ground_scene(80_000, seed=seed).data
+    source = scene[rng.random(scene.shape[0]) < 0.5]
+    target = scene[rng.random(scene.shape[0]) < 0.5]
+    t = np.eye(4)
+    t[:3, :3] = synthetic.random_rotation(rng)
+    t[:3, 3] = rng.uniform(-10, 10, size=3)
+    return source @ t[:3, :3].T + t[:3, 3], target, np.linalg.inv(t)
+
+
+def test_synthetic_scene_from_a_random_pose() -> None:
+    moved, target, t_true = _scene_pair(1)
+    res = register(moved, target, RegistrationConfig(voxel_size=0.5))
+    assert res.success, res.diagnostics
+    re, te = _errors(np.asarray(res.transformation), t_true)
+    assert re < 0.5 and te < 0.1
+    assert res.fitness > 0.5 and res.num_inliers >= 15
+
+
+def test_same_seed_same_result() -> None:
+    moved, target, _ = _scene_pair(2)
+    a = register(moved, target, RegistrationConfig(voxel_size=0.6, seed=3))
+    b = register(moved, target, RegistrationConfig(voxel_size=0.6, seed=3))
+    # the engine's part repeats exactly; Open3D's multi-threaded ICP sums in varying order, so
+    # the refined pose repeats to rounding only
+    assert a.num_inliers == b.num_inliers and a.num_correspondences == b.num_correspondences
+    np.testing.assert_allclose(a.transformation, b.transformation, rtol=0, atol=1e-9)
+
+
+def test_init_fast_path_and_fallback() -> None:
+    moved, target, t_true = _scene_pair(4)
+    res = register(moved, target, RegistrationConfig(voxel_size=0.5), init=t_true)
+    assert res.success and res.diagnostics["path"] == "init"
+    wrong = np.eye(4)
+    wrong[:3, 3] = [500.0, 0.0, 0.0]
+    res = register(moved, target, RegistrationConfig(voxel_size=0.5), init=wrong)
+    assert res.success and "init_rejected" in res.diagnostics  # the global estimate took over
+    assert _errors(np.asarray(res.transformation), t_true)[0] < 0.5
+
+
+def test_result_is_immutable_and_json() -> None:
+    moved, target, _ = _scene_pair(5)
+    res = register(moved, target, RegistrationConfig(voxel_size=0.6))
+    with pytest.raises(ValueError):
+        res.transformation[0, 0] = 2.0  # type: ignore[index]
+    doc = res.to_json()
+    assert set(doc) == {"transformation", "success", "fitness", "inlier_rmse", "num_inliers",
+                        "num_correspondences", "timings"}
+    json.dumps(doc)
+
+
+@pytest.mark.parametrize(
+    ("call", "pattern"),
+    [
+        (lambda: register(np.zeros((5, 2)), np.zeros((5, 3))), r"source must have shape \(N, 3\), got \(5, 2\)"),
+        (lambda: register(np.full((50, 3), np.nan), np.random.rand(50, 3)), r"source has 0 usable points"),
+        (lambda: register(np.random.rand(50, 3), np.random.rand(50, 3), init=np.eye(3)), r"init must be a finite 4x4"),
+        (lambda: RegistrationConfig(voxel_size=-1.0), r"voxel_size: input should be greater than 0, got -1.0"),
+        (lambda: RegistrationConfig(refine={"method": "magic"}), r"refine: invalid RefineConfig: method: input should be 'point_to_plane', 'gicp', 'kiss' or 'none', got 'magic'$"),
+        (lambda: RegistrationConfig(bogus=1), r"bogus: unknown option"),
+    ],
+)
+def test_bad_input(call, pattern: str) -> None:  # type: ignore[no-untyped-def]
+    with pytest.raises(InvalidInputError, match=pattern):
+        call()
+
+
+@pytest.fixture(scope="module")
+def pairs(shared_data: Path) -> dict[str, Pair]:
+    return {name: load_shared_pair(shared_data, name) for name in SHARED_PAIRS}
+
+
+@pytest.mark.parametrize("name", SHARED_PAIRS)
+def test_real_pair_from_a_random_pose(pairs: dict[str, Pair], name: str) -> None:
+    pair = pairs[name]
+    moved, t_true = displaced(pair, np.random.default_rng(zlib.crc32(name.encode())))
+    _check(pair, moved, t_true)
+
+
+def test_kitti_partial_overlap(pairs: dict[str, Pair]) -> None:
+    """Crop the source to the half-space ahead of the car: about half of it overlaps."""
+    pair = pairs["kitti_0_5"]
+    keep = pair.source[:, 0] > 0.0
+    moved, t_true = displaced(Pair(pair.name, pair.source[keep], pair.target, pair.T_target_source,
+                                   pair.rot_tol_deg, pair.trans_tol), np.random.default_rng(7))
+    _check(pair, moved, t_true)
+
+
+def test_sparser_scans(pairs: dict[str, Pair]) -> None:
+    pair = pairs["3dmatch_4_0"]
+    sparse = Pair(pair.name, pair.source[::8], pair.target[::8], pair.T_target_source, pair.rot_tol_deg,
+                  pair.trans_tol)
+    moved, t_true = displaced(sparse, np.random.default_rng(8))
+    _check(sparse, moved, t_true)
+
+
+@pytest.mark.parametrize(("a", "b"), [("kitti_0_1", "bunny_045"), ("hdl", "3dmatch_4_0"), ("kitti_0_5", "hdl"),
+                                      ("hdl", "kitti_0_1")])
+def test_scans_that_do_not_overlap_are_not_trusted(pairs: dict[str, Pair], a: str, b: str) -> None:
+    res = register(pairs[a].source, pairs[b].target)
+    assert not res.success, res.diagnostics
+
+
+def _run_cli(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-c", "from registration.cli import run; run()", *args],
+                          capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL)
+
+
+def test_align_command(tmp_path: Path) -> None:
+    moved, target, t_true = _scene_pair(6)
+    write_points(tmp_path / "s.ply", moved)
+    write_points(tmp_path / "t.npy", target)
+    out = _run_cli("align", str(tmp_path / "s.ply"), str(tmp_path / "t.npy"), "--voxel-size", "0.5", "--json",
+                   "--out", str(tmp_path / "T.txt"))
+    assert out.returncode == 0, out.stderr
+    doc = json.loads(out.stdout)
+    assert doc["success"] is True
+    t = np.asarray(doc["transformation"])
+    assert _errors(t, t_true)[0] < 0.5
+    np.testing.assert_allclose(read_pose(tmp_path / "T.txt"), t, atol=1e-12)
+    # the saved result as --init: the fast path
+    out = _run_cli("align", str(tmp_path / "s.ply"), str(tmp_path / "t.npy"), "--voxel-size", "0.5",
+                   "--init", str(tmp_path / "T.txt"))
+    assert out.returncode == 0, out.stderr
+
+
+def test_align_command_no_overlap_exits_3(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    write_points(tmp_path / "a.npy", rng.uniform(0, 10, size=(3000, 3)))
+    write_points(tmp_path / "b.npy", rng.uniform(100, 200, size=(3000, 3)))
+    out = _run_cli("align", str(tmp_path / "a.npy"), str(tmp_path / "b.npy"), "--json")
+    assert out.returncode == 3, (out.stdout, out.stderr)
+    assert json.loads(out.stdout)["success"] is False
+
+
+@pytest.mark.parametrize(
+    ("args", "pattern"),
+    [
+        (["align", "/nonexistent.ply", "T"], "no such file"),
+        (["align", "S", "T", "--voxel-size", "0"], "voxel_size"),
+        (["align", "S", "T", "--init", "/nonexistent.txt"], "nonexistent.txt"),
+    ],
+)
+def test_align_bad_input_exits_2(tmp_path: Path, args: list[str], pattern: str) -> None:
+    write_points(tmp_path / "s.npy", np.random.default_rng(0).random((100, 3)))
+    args = [str(tmp_path / "s.npy") if a in ("S", "T") else a for a in args]
+    out = _run_cli(*args)
+    assert out.returncode == 2, (out.stdout, out.stderr)
+    assert len(out.stderr.strip().splitlines()) == 1 and "Traceback" not in out.stderr
+    assert pattern in out.stderr
