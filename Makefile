@@ -28,7 +28,9 @@ test: $(STAMP)
 	$(PY) -m pytest -q
 
 bench: $(STAMP)
-	$(PY) benchmarks/engine.py --out BENCHMARKS.md
+	$(PY) benchmarks/engine.py --out .bench-engine.md
+	$(PY) benchmarks/pipeline.py --out .bench-pipeline.md
+	cat .bench-engine.md .bench-pipeline.md > BENCHMARKS.md && rm .bench-engine.md .bench-pipeline.md
 
 clean:
 	rm -rf $(VENV) build *.egg-info

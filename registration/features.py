@@ -36,12 +36,12 @@ not change the result.
 from __future__ import annotations
 
 import logging
-import math
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from .checks import integer_at_least, positive_number
 from .errors import InvalidInputError
 from .robust.models import validate_points
 
@@ -90,17 +90,8 @@ def compute_fpfh(points: Any, normals: Any, radius: float, max_nn: int = 100,
         msg = (f"normals must be unit vectors: {int(off.sum())} rows are not "
                f"(first at row {first}, length {length[first]:.6g})")
         raise InvalidInputError(msg)
-    try:
-        rad = float(radius)
-    except (TypeError, ValueError):
-        msg = f"radius must be a number, got {type(radius).__name__}"
-        raise InvalidInputError(msg) from None
-    if not math.isfinite(rad) or rad <= 0.0:
-        msg = f"radius must be positive and finite, got {rad}"
-        raise InvalidInputError(msg)
-    if isinstance(max_nn, bool) or not isinstance(max_nn, (int, np.integer)) or max_nn < 1:
-        msg = f"max_nn must be an integer >= 1, got {max_nn!r}"
-        raise InvalidInputError(msg)
+    rad = positive_number(radius, "radius")
+    max_nn = integer_at_least(max_nn, "max_nn")
 
     cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(pts))
     cloud.point.normals = o3d.core.Tensor(nrm)

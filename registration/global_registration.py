@@ -40,6 +40,19 @@ IntArray = NDArray[np.int64]
 FloatArray = NDArray[np.float64]
 
 
+@njit(cache=True, inline="always")
+def _compatible(src, tgt, i, j, tol):  # pragma: no cover - compiled
+    """Whether correspondences i and j keep their length: | |s_i - s_j| - |t_i - t_j| | <= tol."""
+    ds = 0.0
+    dt = 0.0
+    for k in range(3):
+        u = src[i, k] - src[j, k]
+        v = tgt[i, k] - tgt[j, k]
+        ds += u * u
+        dt += v * v
+    return abs(math.sqrt(ds) - math.sqrt(dt)) <= tol
+
+
 @njit(cache=True, parallel=True)
 def _degrees(src, tgt, tol):  # pragma: no cover - compiled
     m = src.shape[0]
@@ -47,16 +60,7 @@ def _degrees(src, tgt, tol):  # pragma: no cover - compiled
     for i in prange(m):
         c = 0
         for j in range(m):
-            if j == i:
-                continue
-            ds = 0.0
-            dt = 0.0
-            for k in range(3):
-                u = src[i, k] - src[j, k]
-                v = tgt[i, k] - tgt[j, k]
-                ds += u * u
-                dt += v * v
-            if abs(math.sqrt(ds) - math.sqrt(dt)) <= tol:
+            if j != i and _compatible(src, tgt, i, j, tol):
                 c += 1
         deg[i] = c
     return deg
@@ -68,16 +72,7 @@ def _fill_neighbours(src, tgt, tol, indptr, indices):  # pragma: no cover - comp
     for i in prange(m):
         pos = indptr[i]
         for j in range(m):
-            if j == i:
-                continue
-            ds = 0.0
-            dt = 0.0
-            for k in range(3):
-                u = src[i, k] - src[j, k]
-                v = tgt[i, k] - tgt[j, k]
-                ds += u * u
-                dt += v * v
-            if abs(math.sqrt(ds) - math.sqrt(dt)) <= tol:
+            if j != i and _compatible(src, tgt, i, j, tol):
                 indices[pos] = j
                 pos += 1
 

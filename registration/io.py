@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .checks import existing_file
 from .errors import InvalidInputError
 
 __all__ = ["read_points", "write_points", "POINT_SUFFIXES", "WRITE_SUFFIXES"]
@@ -557,13 +558,7 @@ def read_points(path: str | Path) -> NDArray[np.float64]:
     Raises :class:`InvalidInputError` for a missing, unreadable, empty, truncated or unsupported
     file, for a header whose point count disagrees with the body, and for a file without x/y/z.
     """
-    p = Path(path)
-    if not p.exists():
-        msg = f"{p}: no such file"
-        raise InvalidInputError(msg)
-    if not p.is_file():
-        msg = f"{p}: not a file"
-        raise InvalidInputError(msg)
+    p = existing_file(path)
     suffix = p.suffix.lower()
     if suffix == ".npy":
         pts = _read_npy(p)

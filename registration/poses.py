@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .checks import existing_file
 from .errors import InvalidInputError
 
 __all__ = [
@@ -93,13 +94,7 @@ def _as_pose(value: ArrayLike, where: str, tol: float = ORTHONORMAL_TOLERANCE) -
 
 
 def _lines(path: str | Path) -> tuple[Path, list[str]]:
-    p = Path(path)
-    if not p.exists():
-        msg = f"{p}: no such file"
-        raise InvalidInputError(msg)
-    if not p.is_file():
-        msg = f"{p}: not a file"
-        raise InvalidInputError(msg)
+    p = existing_file(path)
     try:
         text = p.read_bytes().decode("utf-8")
     except OSError as exc:

@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from .checks import integer_at_least, positive_number
 from .errors import InvalidInputError
 from .fitting import fit_plane
 from .robust.models import validate_points
@@ -68,25 +69,6 @@ def _at_least(arr: FloatArray, n: int, stage: str, what: str = "points") -> None
     if arr.shape[0] < n:
         msg = f"{stage} needs at least {n} {what}, got {arr.shape[0]}"
         raise InvalidInputError(msg)
-
-
-def _positive(value: Any, name: str) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        msg = f"{name} must be a number, got {type(value).__name__}"
-        raise InvalidInputError(msg) from None
-    if not math.isfinite(v) or v <= 0.0:
-        msg = f"{name} must be positive and finite, got {v}"
-        raise InvalidInputError(msg)
-    return v
-
-
-def _count(value: Any, name: str, minimum: int = 1) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        msg = f"{name} must be an integer >= {minimum}, got {value!r}"
-        raise InvalidInputError(msg)
-    return int(value)
 
 
 def drop_nonfinite(points: Any) -> tuple[FloatArray, BoolArray]:
@@ -161,7 +143,7 @@ def voxel_downsample(points: Any, voxel_size: float) -> FloatArray:
     non-finite ``voxel_size`` (or one so small that voxel keys overflow).
     """
     arr = _nonempty(points)
-    size = _positive(voxel_size, "voxel_size")
+    size = positive_number(voxel_size, "voxel_size")
     scaled = arr / size
     reach = float(np.abs(scaled).max())
     if not reach < _MAX_VOXEL_KEY:
@@ -215,8 +197,8 @@ def estimate_normals(
 
     arr = _nonempty(points)
     _at_least(arr, 3, "estimate_normals")
-    rad = _positive(radius, "radius")
-    nn = _count(max_nn, "max_nn", minimum=3)
+    rad = positive_number(radius, "radius")
+    nn = integer_at_least(max_nn, "max_nn", minimum=3)
     view = None
     if orient_towards is not None:
         view = np.asarray(orient_towards, dtype=np.float64)
@@ -259,7 +241,7 @@ def remove_ground(
     """
     arr = _nonempty(points)
     _at_least(arr, 3, "remove_ground")
-    thr = _positive(threshold, "threshold")
+    thr = positive_number(threshold, "threshold")
     tilt_max = float(max_tilt_deg)
     if not 0.0 <= tilt_max <= 90.0:
         msg = f"max_tilt_deg must be in [0, 90], got {tilt_max}"

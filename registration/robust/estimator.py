@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from ..checks import positive_number
 from ..errors import InvalidInputError, NoConsensusError
 from . import _kernels as K
 from .local_optimization import Evaluation, LocalOptimizer, LoRansac
@@ -74,15 +75,7 @@ def _check_threshold(threshold: float | None, scorer: Scorer) -> float:
             msg = f"{type(scorer).__name__} needs a threshold; only LMedS runs without one"
             raise InvalidInputError(msg)
         return math.inf
-    try:
-        t = float(threshold)
-    except (TypeError, ValueError):
-        msg = f"threshold must be a number, got {threshold!r}"
-        raise InvalidInputError(msg) from None
-    if not math.isfinite(t) or t <= 0:
-        msg = f"threshold must be positive and finite, got {threshold}"
-        raise InvalidInputError(msg)
-    return t
+    return positive_number(threshold, "threshold")
 
 
 class _Problem:
