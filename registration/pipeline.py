@@ -88,6 +88,9 @@ class ValidationConfig(Settings):
     min_inliers: int = Field(10, ge=3)
     min_inlier_ratio: float = Field(0.005, ge=0, le=1)
     min_fitness: float = Field(0.15, ge=0, le=1)
+    # ICP from a caller's guess has no feature correspondences to vouch for it, and two
+    # unrelated LiDAR scans overlap by their ground alone up to a fitness of about 0.35
+    init_min_fitness: float = Field(0.5, ge=0, le=1)
     max_refine_rotation_deg: float = Field(10.0, gt=0)  # ICP may correct the global estimate this much
 
 
@@ -252,7 +255,7 @@ def register(source: Any, target: Any, config: RegistrationConfig | None = None,
         t0 = time.perf_counter()
         t_ref, fit, rmse, ncorr, info = refine_from(t_guess)
         timings["refine"] = time.perf_counter() - t0
-        if fit >= val.min_fitness:
+        if fit >= max(val.min_fitness, val.init_min_fitness):
             diag["path"] = "init"
             timings["total"] = time.perf_counter() - t_all
             return _result(t_ref, fit, rmse, 0, 0, True, info, timings, diag)
