@@ -45,10 +45,6 @@ import gc
 import math
 import os
 import platform
-import resource
-import shlex
-import statistics
-import subprocess
 import sys
 import time
 from collections import Counter
@@ -70,6 +66,21 @@ from registration import estimate_rigid_transform, fit_plane, synthetic
 from registration.errors import ScanregError
 
 from registration.robust import warmup
+from bench_common import (  # the scripts' shared report helpers (this folder is on sys.path)
+    CpuSnapshot,
+    _cpu_model,
+    _git_revision,
+    _memory_gib,
+    _physical_cores,
+    fmt_num,
+    fmt_ratio,
+    fmt_time,
+    interference,
+    median,
+    pose_errors,
+    reproduce_command,
+    table,
+)
 
 FloatArray = NDArray[np.float64]
 T = TypeVar("T")
@@ -199,41 +210,8 @@ def timed_or_error(fn: Callable[[], T], errors: tuple[type[Exception], ...]) -> 
     return out, time.perf_counter() - t0
 
 
-def median(xs: Sequence[float]) -> float:
-    return float(statistics.median(xs)) if xs else math.nan
-
-
-def fmt_time(s: float) -> str:
-    if not math.isfinite(s):
-        return "n/a"
-    if s < 1e-3:
-        return f"{s * 1e6:.3g} µs"
-    if s < 1.0:
-        return f"{s * 1e3:.3g} ms"
-    return f"{s:.3g} s"
-
-
-def fmt_ratio(x: float) -> str:
-    return "n/a" if not math.isfinite(x) else f"{x:.1f}×" if x >= 10 else f"{x:.2f}×"
-
-
-def fmt_num(x: float, digits: int = 3) -> str:
-    """``digits`` significant digits; ``fail`` for an infinite error, ``n/a`` for NaN."""
-    if math.isnan(x):
-        return "n/a"
-    if math.isinf(x):
-        return "fail"
-    return f"{x:.{digits}g}"
-
-
 def fmt_int(x: float | None) -> str:
     return "n/a" if x is None or not math.isfinite(x) else f"{round(x):,}"
-
-
-def table(headers: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
-    out = ["| " + " | ".join(headers) + " |", "|" + "|".join("---" for _ in headers) + "|"]
-    out += ["| " + " | ".join(r) + " |" for r in rows]
-    return out
 
 
 def unit_plane(plane: Sequence[float]) -> FloatArray:
@@ -257,16 +235,6 @@ def recount(points: FloatArray, plane: FloatArray, threshold: float) -> int:
     return int(np.count_nonzero(np.abs(points @ plane[:3] + plane[3]) <= threshold))
 
 
-def pose_errors(t_est: FloatArray, t_true: FloatArray) -> tuple[float, float]:
-    """Rotation error (degrees) and translation error (metres)."""
-    if not np.isfinite(t_est).all():
-        return 180.0, math.inf
-    r = t_est[:3, :3] @ t_true[:3, :3].T
-    c = (float(np.trace(r)) - 1.0) / 2.0
-    rot = math.degrees(math.acos(max(-1.0, min(1.0, c))))
-    return rot, float(np.linalg.norm(t_est[:3, 3] - t_true[:3, 3]))
-
-
 def ransac_bound(inlier_ratio: float, sample_size: int, confidence: float) -> float:
     """Iterations the textbook adaptive bound asks for at this inlier ratio."""
     w = inlier_ratio**sample_size
@@ -279,94 +247,6 @@ def ransac_bound(inlier_ratio: float, sample_size: int, confidence: float) -> fl
 
 # --------------------------------------------------------------------------------------------
 # Machine description
-
-
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
-def _physical_cores() -> int | None:
-    try:
-        pairs: set[tuple[str, str]] = set()
-        phys = core = ""
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("physical id"):
-                phys = line.split(":", 1)[1].strip()
-            elif line.startswith("core id"):
-                core = line.split(":", 1)[1].strip()
-                pairs.add((phys, core))
-        return len(pairs) or None
-    except OSError:
-        return None
-
-
-def _memory_gib() -> float | None:
-    try:
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            if line.startswith("MemTotal:"):
-                return int(line.split()[1]) / (1 << 20)
-    except (OSError, ValueError, IndexError):
-        pass
-    return None
-
-
-def _git_revision() -> str:
-    try:
-        rev = subprocess.run(["git", "-C", str(REPO_ROOT), "rev-parse", "--short", "HEAD"],
-                             capture_output=True, text=True, check=True, timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(REPO_ROOT), "status", "--porcelain"],
-                               capture_output=True, text=True, check=True, timeout=10).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    return f"{rev} (working tree has uncommitted changes)" if dirty else rev
-
-
-def reproduce_command() -> str:
-    def rel(p: str) -> str:
-        path = Path(p).absolute()
-        try:
-            return str(path.relative_to(REPO_ROOT))
-        except ValueError:
-            return str(path)
-
-    env = [f"{k}={shlex.quote(os.environ[k])}" for k in RELEVANT_ENV if k in os.environ]
-    return " ".join([*env, shlex.join([rel(sys.executable), rel(sys.argv[0]), *sys.argv[1:]])])
-
-
-@dataclass(frozen=True)
-class CpuSnapshot:
-    """Machine-wide busy CPU time and this process's own CPU time, in seconds."""
-
-    wall: float
-    machine_busy: float | None
-    own: float
-    load: tuple[float, float, float]
-
-    @staticmethod
-    def take() -> CpuSnapshot:
-        busy: float | None = None
-        try:
-            fields = Path("/proc/stat").read_text().splitlines()[0].split()[1:]
-            # user nice system idle iowait irq softirq steal ...: busy excludes idle and iowait
-            vals = [int(v) for v in fields[:8]]
-            busy = (sum(vals) - vals[3] - vals[4]) / os.sysconf("SC_CLK_TCK")
-        except (OSError, ValueError, IndexError):
-            pass
-        ru = resource.getrusage(resource.RUSAGE_SELF)
-        return CpuSnapshot(time.perf_counter(), busy, ru.ru_utime + ru.ru_stime, os.getloadavg())
-
-
-def interference(start: CpuSnapshot, end: CpuSnapshot) -> float | None:
-    """CPU-seconds other processes used during the run, or None if unknown."""
-    if start.machine_busy is None or end.machine_busy is None:
-        return None
-    return max(0.0, (end.machine_busy - start.machine_busy) - (end.own - start.own))
 
 
 def machine_header(cfg: Config, started: dt.datetime, start: CpuSnapshot, end: CpuSnapshot) -> list[str]:

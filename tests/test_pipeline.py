@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 from registration import InvalidInputError, RegistrationConfig, register, synthetic
-from registration.io import read_points, write_points
+from registration.io import write_points
 from registration.pairs import SHARED_PAIRS, Pair, displaced, load_shared_pair
-from registration.poses import read_pose, write_pose
+from registration.poses import read_pose
 
 from .conftest import rotation_error_deg
 

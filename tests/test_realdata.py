@@ -6,7 +6,6 @@ from pathlib import Path
 
 import numpy as np
 import open3d as o3d
-import pytest
 from scipy.spatial import cKDTree
 
 from registration import estimate_rigid_transform, fit_plane
