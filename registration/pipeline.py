@@ -87,7 +87,7 @@ class ValidationConfig(Settings):
 
     min_inliers: int = Field(10, ge=3)
     min_inlier_ratio: float = Field(0.005, ge=0, le=1)
-    min_fitness: float = Field(0.15, ge=0, le=1)
+    min_fitness: float = Field(0.3, ge=0, le=1)  # a wrong indoor pose with 19 agreeing matches had 0.24
     # ICP from a caller's guess has no feature correspondences to vouch for it, and two
     # unrelated LiDAR scans overlap by their ground alone up to a fitness of about 0.35
     init_min_fitness: float = Field(0.5, ge=0, le=1)

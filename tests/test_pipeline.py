@@ -184,3 +184,20 @@ def test_align_bad_input_exits_2(tmp_path: Path, args: list[str], pattern: str) 
     assert out.returncode == 2, (out.stdout, out.stderr)
     assert len(out.stderr.strip().splitlines()) == 1 and "Traceback" not in out.stderr
     assert pattern in out.stderr
+
+
+def test_success_is_only_claimed_when_right_on_a_hard_partial_overlap(pairs: dict[str, Pair]) -> None:
+    """Half of an indoor fragment (about 50 % of its points overlap less): the pipeline may not
+    solve every displacement, but a result it calls a success must be right."""
+    pair = pairs["3dmatch_4_0"]
+    keep = pair.source[:, 0] >= np.quantile(pair.source[:, 0], 0.5)
+    half = Pair(pair.name, pair.source[keep], pair.target, pair.T_target_source, pair.rot_tol_deg, pair.trans_tol)
+    solved = 0
+    for seed in range(3):
+        moved, t_true = displaced(half, np.random.default_rng(seed))
+        res = register(moved, pair.target)
+        re, te = _errors(np.asarray(res.transformation), t_true)
+        right = re < pair.rot_tol_deg and te < pair.trans_tol
+        assert right or not res.success, (seed, re, te, res.diagnostics)
+        solved += right
+    assert solved >= 1
