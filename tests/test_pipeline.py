@@ -113,10 +113,11 @@ def test_real_pair_from_a_random_pose(pairs: dict[str, Pair], name: str) -> None
     _check(pair, moved, t_true)
 
 
-def test_kitti_partial_overlap(pairs: dict[str, Pair]) -> None:
-    """Crop the source to the half-space ahead of the car: about half of it overlaps."""
+@pytest.mark.parametrize("share", [0.5, 0.3])
+def test_kitti_partial_overlap(pairs: dict[str, Pair], share: float) -> None:
+    """Keep only the front ``share`` of the source scan (by x in its own frame)."""
     pair = pairs["kitti_0_5"]
-    keep = pair.source[:, 0] > 0.0
+    keep = pair.source[:, 0] >= np.quantile(pair.source[:, 0], 1.0 - share)
     moved, t_true = displaced(Pair(pair.name, pair.source[keep], pair.target, pair.T_target_source,
                                    pair.rot_tol_deg, pair.trans_tol), np.random.default_rng(7))
     _check(pair, moved, t_true)
