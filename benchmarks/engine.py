@@ -67,6 +67,7 @@ from registration.errors import ScanregError
 
 from registration.robust import warmup
 from bench_common import (  # the scripts' shared report helpers (this folder is on sys.path)
+    RELEVANT_ENV,
     CpuSnapshot,
     _cpu_model,
     _git_revision,
@@ -84,10 +85,6 @@ from bench_common import (  # the scripts' shared report helpers (this folder is
 
 FloatArray = NDArray[np.float64]
 T = TypeVar("T")
-REPO_ROOT = Path(__file__).resolve().parent.parent
-# Environment variables that change how the engines run; shown in the report when set.
-RELEVANT_ENV = ("OMP_NUM_THREADS", "OMP_WAIT_POLICY", "NUMBA_NUM_THREADS", "NUMBA_THREADING_LAYER",
-                "NUMBA_CACHE_DIR", "NUMBA_DISABLE_JIT")
 O3DReg = o3d.pipelines.registration
 
 # Goals the report checks against.

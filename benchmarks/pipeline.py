@@ -82,6 +82,8 @@ from numpy.typing import NDArray
 from registration.pairs import SHARED_PAIRS, Pair, displaced, load_shared_pair
 from registration.pipeline import RegistrationConfig, choose_voxel_size, register
 from bench_common import (  # the scripts' shared report helpers (this folder is on sys.path)
+    RELEVANT_ENV,
+    REPO_ROOT,
     CpuSnapshot,
     _cpu_model,
     _git_revision,
@@ -101,19 +103,9 @@ if TYPE_CHECKING:
     from registration.matching import Correspondences
 
 FloatArray = NDArray[np.float64]
-REPO_ROOT = Path(__file__).resolve().parent.parent
 O3DReg = o3d.pipelines.registration
 DEFAULT_DATA = REPO_ROOT.parent / "shared" / "data"
 QUICK_PAIRS = ("kitti_0_1", "3dmatch_6_0", "bunny_045")
-# Environment variables that change how the methods run; shown in the report when set.
-RELEVANT_ENV = (
-    "OMP_NUM_THREADS",
-    "OMP_WAIT_POLICY",
-    "NUMBA_NUM_THREADS",
-    "NUMBA_THREADING_LAYER",
-    "NUMBA_CACHE_DIR",
-    "NUMBA_DISABLE_JIT",
-)
 
 # Goals the report checks against.
 GLOBAL_SPEEDUP_GOAL = 10.0  # Open3D correspondence RANSAC time / scanreg global time, same input
