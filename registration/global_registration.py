@@ -40,40 +40,54 @@ IntArray = NDArray[np.int64]
 FloatArray = NDArray[np.float64]
 
 
-@njit(cache=True, inline="always")
-def _compatible(src, tgt, i, j, tol):  # pragma: no cover - compiled
-    """Whether correspondences i and j keep their length: | |s_i - s_j| - |t_i - t_j| | <= tol."""
-    ds = 0.0
-    dt = 0.0
-    for k in range(3):
-        u = src[i, k] - src[j, k]
-        v = tgt[i, k] - tgt[j, k]
-        ds += u * u
-        dt += v * v
-    return abs(math.sqrt(ds) - math.sqrt(dt)) <= tol
+@njit(cache=True, fastmath=True)
+def _compatible_row(sx, sy, sz, tx, ty, tz, i, tol2, tol4, row):  # pragma: no cover - compiled
+    """``row[j]``: whether correspondences i and j keep their length,
+    ``| |s_i - s_j| - |t_i - t_j| | <= tol``, without a square root, so that the loop vectorises.
+    With ``A = |s_i - s_j|^2`` and ``B = |t_i - t_j|^2`` the test is ``A + B - tol^2 <= 2 sqrt(AB)``:
+    true when the left side is at most 0, else equivalent to its square,
+    ``(A - B)^2 + tol^4 <= 2 tol^2 (A + B)``."""
+    a0, a1, a2, b0, b1, b2 = sx[i], sy[i], sz[i], tx[i], ty[i], tz[i]
+    for j in range(sx.shape[0]):
+        u0, u1, u2 = sx[j] - a0, sy[j] - a1, sz[j] - a2
+        v0, v1, v2 = tx[j] - b0, ty[j] - b1, tz[j] - b2
+        a = u0 * u0 + u1 * u1 + u2 * u2
+        b = v0 * v0 + v1 * v1 + v2 * v2
+        s = a + b
+        d = a - b
+        row[j] = (s <= tol2) | (d * d + tol4 <= 2.0 * tol2 * s)
+    row[i] = False
 
 
 @njit(cache=True)
-def _compatibility_matrix(src, tgt, tol):  # pragma: no cover - compiled
-    """The symmetric (M, M) boolean compatibility matrix, each pair tested once."""
+def _compatibility(src, tgt, tol):  # pragma: no cover - compiled
+    """The symmetric (M, M) boolean compatibility matrix and its CSR form (indptr, indices), in
+    one pass over full rows (twice the pair tests of a triangle, but each row vectorises: 4 ms
+    for 1,500 KITTI correspondences, against 16 ms for a triangle with square roots and a
+    second pass for the CSR)."""
     m = src.shape[0]
-    out = np.zeros((m, m), dtype=np.bool_)
+    dense = np.empty((m, m), dtype=np.bool_)
+    sx, sy, sz = src[:, 0].copy(), src[:, 1].copy(), src[:, 2].copy()
+    tx, ty, tz = tgt[:, 0].copy(), tgt[:, 1].copy(), tgt[:, 2].copy()
+    tol2 = tol * tol
+    tol4 = tol2 * tol2
+    indptr = np.zeros(m + 1, dtype=np.int64)
+    cap = 16 * m
+    indices = np.empty(cap, dtype=np.int64)
     for i in range(m):
-        for j in range(i + 1, m):
-            if _compatible(src, tgt, i, j, tol):
-                out[i, j] = True
-                out[j, i] = True
-    return out
-
-
-@njit(cache=True)
-def _csr_rows(dense, indptr, indices):  # pragma: no cover - compiled
-    for i in range(dense.shape[0]):
+        row = dense[i]
+        _compatible_row(sx, sy, sz, tx, ty, tz, i, tol2, tol4, row)
         pos = indptr[i]
-        for j in range(dense.shape[1]):
-            if dense[i, j]:
-                indices[pos] = j
-                pos += 1
+        if pos + m > cap:  # room for a full row
+            cap = max(2 * cap, pos + m)
+            grown = np.empty(cap, dtype=np.int64)
+            grown[:pos] = indices[:pos]
+            indices = grown
+        for j in range(m):  # branch-free compaction
+            indices[pos] = j
+            pos += row[j]
+        indptr[i + 1] = pos
+    return dense, indptr, indices[: indptr[m]].copy()
 
 
 def compatibility_graph(source_points: Any, target_points: Any, tolerance: float) -> tuple[IntArray, IntArray]:
@@ -91,20 +105,14 @@ def compatibility_graph(source_points: Any, target_points: Any, tolerance: float
     if not math.isfinite(tolerance) or tolerance <= 0:
         msg = f"tolerance must be positive and finite, got {tolerance}"
         raise InvalidInputError(msg)
-    # one pass over the pairs into a dense matrix (M^2 bytes: 6 MB for the default 2,500),
-    # then CSR by numpy: about 3x faster than two passes that test every pair twice
+    # one pass over the pairs into a dense matrix (M^2 bytes: 2 MB for the default 1,500)
     _, indptr, indices = _graph(src, tgt, float(tolerance))
     return indptr, indices
 
 
 def _graph(src: FloatArray, tgt: FloatArray, tolerance: float) -> tuple[NDArray[np.bool_], IntArray, IntArray]:
     """The dense compatibility matrix and its CSR form (validated input)."""
-    dense = _compatibility_matrix(src, tgt, tolerance)
-    indptr = np.zeros(src.shape[0] + 1, dtype=np.int64)
-    np.cumsum(dense.sum(axis=1), out=indptr[1:])
-    indices = np.empty(int(indptr[-1]), dtype=np.int64)
-    _csr_rows(dense, indptr, indices)
-    return dense, indptr, indices
+    return _compatibility(np.ascontiguousarray(src), np.ascontiguousarray(tgt), float(tolerance))
 
 
 @njit(cache=True)

@@ -37,6 +37,25 @@ def test_compatibility_graph_matches_brute_force() -> None:
     assert np.median(deg_in) >= len(inl) - 2
 
 
+def test_compatibility_graph_is_exact_near_the_tolerance_at_street_scale() -> None:
+    """The square-root-free test agrees with ``| |s_i - s_j| - |t_i - t_j| | <= tol`` on 100 m
+    scenes whose length differences crowd about the tolerance (pairs within 1e-9 m of it, where
+    either rounding may fall, are left out)."""
+    rng = np.random.default_rng(4)
+    src = rng.uniform(-50.0, 50.0, (400, 3))
+    tgt = src + rng.normal(0.0, 0.2, (400, 3))  # length differences of about the tolerance
+    tol = 0.3
+    indptr, indices = compatibility_graph(src, tgt, tol)
+    gap = np.abs(np.linalg.norm(src[:, None] - src[None], axis=2) - np.linalg.norm(tgt[:, None] - tgt[None], axis=2))
+    want = (gap <= tol) & ~np.eye(400, dtype=bool)
+    got = np.zeros_like(want)
+    got[np.repeat(np.arange(400), np.diff(indptr)), indices] = True
+    clear = np.abs(gap - tol) > 1e-9
+    assert 0.2 < want.mean() < 0.8  # many pairs on both sides of the tolerance
+    np.testing.assert_array_equal(got[clear], want[clear])
+    np.testing.assert_array_equal(got, got.T)
+
+
 def test_compatibility_sampler_draws_compatible_triples() -> None:
     s = synthetic.correspondences(2000, 0.95, 0.01, seed=2)
     smp = CompatibilitySampler(source_points=s.data[:, :3], target_points=s.data[:, 3:], tolerance=0.05)
