@@ -229,6 +229,7 @@ class _Scale:
         self._points: dict[str, FloatArray] = {}
         self._normals: dict[str, FloatArray] = {}
         self._features: dict[str, FloatArray] = {}
+        self._target_tree: Any = None
 
     @classmethod
     def with_target(cls, src: FloatArray, level: TargetLevel, fcfg: FeatureConfig) -> _Scale:
@@ -246,6 +247,14 @@ class _Scale:
             full = self._full[name]
             self._points[name] = _downsample(full, _checked_size(full, self.voxel))
         return self._points[name]
+
+    def target_tree(self) -> Any:
+        """A scipy ``cKDTree`` of the target's points, for the measures of a pose."""
+        from scipy.spatial import cKDTree
+
+        if self._target_tree is None:
+            self._target_tree = cKDTree(self.points("target"))
+        return self._target_tree
 
     def normals(self, name: str) -> FloatArray:
         # Oriented towards the cloud's own centroid, which moves with the cloud: the features
@@ -555,31 +564,27 @@ def _shown(vis: Visualizer, source: FloatArray, result: RegistrationResult) -> R
 def _refine(level: _Scale, fine: _Scale, t_init: FloatArray, rcfg: RefineConfig, diag: dict[str, Any],
             on_iteration: IcpCallback | None) -> tuple[FloatArray, float, float, int, FloatArray]:
     """ICP from ``t_init`` on ``level``'s clouds, then on the finest clouds when ``level`` is
-    coarser; (transformation, fitness, inlier_rmse, correspondences, information) at the end."""
-    from .refine import evaluate_alignment, icp
+    coarser; (transformation, fitness, inlier_rmse, correspondences, information) at the end,
+    measured once, on the finest clouds."""
+    from .refine import _cloud, _icp_step, evaluate_alignment
 
     dist = rcfg.distance * fine.voxel
-    if rcfg.method == "none":
-        fit, rmse, ncorr, info = evaluate_alignment(fine.points("source"), fine.points("target"), t_init, dist)
-        return t_init, fit, rmse, ncorr, info
     t = t_init
     iterations: list[int] = []
-    history: list[list[float]] = []
-    # (point-to-plane ICP needs only the target's normals: the fine source's are not computed;
-    # the coarse source alone would bias the result, its voxel centroids lie off curved surfaces)
-    steps = ((level, level), (fine, fine)) if level is not fine else ((fine, fine),)
-    for s_lv, lv in steps:
-        res = icp(s_lv.points("source"), lv.points("target"), t, voxel_sizes=(0.0,),
-                  max_correspondence_distance=rcfg.distance * lv.voxel, method=rcfg.method,
-                  max_iterations=rcfg.max_iterations,
-                  source_normals=s_lv.normals("source") if rcfg.method == "gicp" else None,
-                  target_normals=lv.normals("target") if rcfg.method != "kiss" else None,
-                  on_iteration=on_iteration)
-        t = np.array(res.transformation)
-        iterations.extend(res.iterations)
-        history.extend(list(h) for h in res.history)
-    diag["icp"] = {"iterations": iterations, "history": history}
-    return t, res.fitness, res.inlier_rmse, res.num_correspondences, np.array(res.information)
+    if rcfg.method != "none":
+        # (point-to-plane ICP needs only the target's normals: the fine source's are not computed;
+        # the coarse source alone would bias the result, its voxel centroids lie off curved surfaces)
+        for lv in ((level, fine) if level is not fine else (fine,)):
+            src_pc = _cloud(lv.points("source"), lv.normals("source") if rcfg.method == "gicp" else None)
+            tgt_pc = _cloud(lv.points("target"), lv.normals("target") if rcfg.method != "kiss" else None)
+            t, its = _icp_step(src_pc, tgt_pc, t, rcfg.distance * lv.voxel, rcfg.distance * lv.voxel / 2.0, rcfg.method,
+                               rcfg.max_iterations, True, on_iteration)
+            iterations.append(its)
+    fit, rmse, ncorr, info = evaluate_alignment(fine.points("source"), fine.points("target"), t, dist,
+                                                target_tree=fine.target_tree())
+    if rcfg.method != "none":
+        diag["icp"] = {"iterations": iterations, "fitness": fit, "inlier_rmse": rmse}
+    return t, fit, rmse, ncorr, info
 
 
 def _attempt(level: _Scale, fine: _Scale, cfg: RegistrationConfig, timings: dict[str, float],
@@ -654,6 +659,7 @@ def _attempt(level: _Scale, fine: _Scale, cfg: RegistrationConfig, timings: dict
     # again under it: a ground plane alone gives two unrelated LiDAR scans a fitness of 0.35,
     # but no correspondences), overlap the target, and keep the global estimate's rotation
     # (ICP may correct a rough estimate's translation by many voxels on a small overlap).
+    t0 = time.perf_counter()
     val = cfg.validation
     dist = cfg.refine.distance * level.voxel
     inl = _agreeing(src_d, tgt_d, corr, t_ref, dist)
@@ -689,6 +695,7 @@ def _attempt(level: _Scale, fine: _Scale, cfg: RegistrationConfig, timings: dict
             diag["rival"] = rival
             checks["unambiguous"] = not rival["ambiguous"]
     diag["checks"] = checks
+    _add_time(timings, "validate", t0)
     ok = all(checks.values())
     if not ok:
         diag["failure"] = "validation: " + ", ".join(k for k, v in checks.items() if not v)
@@ -749,11 +756,9 @@ def _constraint_ratio(source: FloatArray, fine: _Scale, t: FloatArray, dist: flo
     within ``dist``; ``c`` is their centroid and ``L`` their RMS distance from it, which puts
     rotation and translation on one scale. A plane or a corridor leaves a translation free, a
     sphere every rotation: their ratio is about 0. Returns 0 when nothing overlaps."""
-    from scipy.spatial import cKDTree
-
     tgt = fine.points("target")
     moved = source @ t[:3, :3].T + t[:3, 3]
-    d, idx = cKDTree(tgt).query(moved, distance_upper_bound=dist)
+    d, idx = fine.target_tree().query(moved, distance_upper_bound=dist)
     hit = np.isfinite(d)
     if hit.sum() < 6:
         return 0.0
@@ -778,8 +783,8 @@ def _chance_inliers(src: FloatArray, tgt: FloatArray, t: FloatArray, dist: float
     moved = src @ t[:3, :3].T + t[:3, 3]
     if moved.shape[0] < 4:
         return 0
-    try:
-        n = np.asarray(fit_plane(tgt, voxel, seed=seed).model[:3], dtype=np.float64)
+    try:  # the normal alone is wanted: no local optimisation (5 of 7 ms on 8,000 KITTI matches)
+        n = np.asarray(fit_plane(tgt, voxel, seed=seed, local_optimization=False).model[:3], dtype=np.float64)
     except (NoConsensusError, InvalidInputError):
         n = np.array([0.0, 0.0, 1.0])
     u = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
@@ -787,16 +792,19 @@ def _chance_inliers(src: FloatArray, tgt: FloatArray, t: FloatArray, dist: float
     w = np.cross(n, u)
     centre = moved.mean(axis=0)
     rng = np.random.default_rng(seed)
-    best = 0
-    for _ in range(trials):
+    k = np.array([[0.0, -n[2], n[1]], [n[2], 0.0, -n[0]], [-n[1], n[0], 0.0]])
+    turns = np.empty((trials, 3, 3))
+    shifts = np.empty((trials, 3))
+    for i in range(trials):
         a = math.radians(rng.uniform(30.0, 330.0))
-        k = np.array([[0.0, -n[2], n[1]], [n[2], 0.0, -n[0]], [-n[1], n[0], 0.0]])
-        r = np.eye(3) + math.sin(a) * k + (1.0 - math.cos(a)) * (k @ k)  # Rodrigues about n
+        turns[i] = np.eye(3) + math.sin(a) * k + (1.0 - math.cos(a)) * (k @ k)  # Rodrigues about n
         phi = rng.uniform(0.0, 2.0 * math.pi)
-        shift = rng.uniform(10.0, 40.0) * voxel * (math.cos(phi) * u + math.sin(phi) * w)
-        p = (moved - centre) @ r.T + centre + shift
-        best = max(best, int((np.linalg.norm(p - tgt, axis=1) <= dist).sum()))
-    return best
+        shifts[i] = rng.uniform(10.0, 40.0) * voxel * (math.cos(phi) * u + math.sin(phi) * w)
+    # every trial at once, by one matrix product: (K, trials, 3) moved points
+    p = ((moved - centre) @ turns.transpose(2, 0, 1).reshape(3, -1)).reshape(-1, trials, 3)
+    p += centre + shifts
+    p -= tgt[:, None, :]
+    return int((np.einsum("kti,kti->kt", p, p) <= dist * dist).sum(axis=0).max())
 
 
 def _off_plane(points: FloatArray, voxel: float, seed: int | None) -> int:

@@ -56,17 +56,37 @@ def _cloud(points: FloatArray, normals: FloatArray | None = None) -> Any:
 
 
 def evaluate_alignment(source: Any, target: Any, transformation: FloatArray,
-                       max_correspondence_distance: float) -> tuple[float, float, int, FloatArray]:
-    """(fitness, inlier_rmse, correspondences, 6x6 information) of a pose on two clouds."""
-    import open3d as o3d
+                       max_correspondence_distance: float, *,
+                       target_tree: Any = None) -> tuple[float, float, int, FloatArray]:
+    """(fitness, inlier_rmse, correspondences, 6x6 information) of a pose on two clouds, as
+    Open3D's ``evaluate_registration`` and ``get_information_matrix_from_point_clouds`` give
+    them: each moved source point's nearest target point within the distance is its
+    correspondence; the information sums, over those target points ``(x, y, z)``, ``G^T G`` with
+    ``G = [[0, z, -y, 1, 0, 0], [-z, 0, x, 0, 1, 0], [y, -x, 0, 0, 0, 1]]``. One k-d tree
+    (scipy's; ``target_tree``, a ``cKDTree`` of ``target``, when the caller has one) serves
+    both, where Open3D builds one for each. ``source`` and ``target`` are (N, 3) arrays or Open3D
+    point clouds."""
+    from scipy.spatial import cKDTree
 
-    reg = o3d.pipelines.registration
-    src = source if not isinstance(source, np.ndarray) else _cloud(source)
-    tgt = target if not isinstance(target, np.ndarray) else _cloud(target)
-    ev = reg.evaluate_registration(src, tgt, max_correspondence_distance, transformation)
-    info = np.asarray(reg.get_information_matrix_from_point_clouds(
-        src, tgt, max_correspondence_distance, transformation), dtype=np.float64)
-    return float(ev.fitness), float(ev.inlier_rmse), int(len(ev.correspondence_set)), info
+    src = np.asarray(source.points) if not isinstance(source, np.ndarray) else source
+    tgt = np.asarray(target.points) if not isinstance(target, np.ndarray) else target
+    t = np.asarray(transformation, dtype=np.float64)
+    if src.shape[0] == 0 or tgt.shape[0] == 0:
+        return 0.0, 0.0, 0, np.zeros((6, 6))
+    tree = target_tree if target_tree is not None else cKDTree(tgt)
+    d, idx = tree.query(src @ t[:3, :3].T + t[:3, 3], distance_upper_bound=max_correspondence_distance)
+    hit = d <= max_correspondence_distance
+    n = int(hit.sum())
+    if n == 0:
+        return 0.0, 0.0, 0, np.zeros((6, 6))
+    q = tgt[idx[hit]]
+    x, y, z = q[:, 0], q[:, 1], q[:, 2]
+    zero, one = np.zeros(n), np.ones(n)
+    g = np.stack([np.stack([zero, z, -y, one, zero, zero], axis=1),
+                  np.stack([-z, zero, x, zero, one, zero], axis=1),
+                  np.stack([y, -x, zero, zero, zero, one], axis=1)]).reshape(-1, 6)
+    info = g.T @ g
+    return n / src.shape[0], float(math.sqrt(float((d[hit] ** 2).mean()))), n, info
 
 
 def _check_pose(init: Any) -> FloatArray:

@@ -180,6 +180,31 @@ def test_information_matrix_is_in_the_callers_frame() -> None:
     np.testing.assert_allclose(res.information, info, rtol=1e-6, atol=1e-6 * float(np.abs(info).max()))
 
 
+def test_evaluate_alignment_measures_as_open3d_does() -> None:
+    """One k-d tree for fitness, RMSE, correspondences and information, equal to Open3D's
+    ``evaluate_registration`` and ``get_information_matrix_from_point_clouds``."""
+    import open3d as o3d
+
+    from registration.refine import evaluate_alignment
+
+    reg = o3d.pipelines.registration
+    rng = np.random.default_rng(3)
+    src = rng.uniform(-10.0, 10.0, (5000, 3))
+    tgt = src + rng.normal(0.0, 0.05, src.shape) + np.array([3.0, -2.0, 1.0])
+    t = np.eye(4)
+    t[:3, 3] = [3.02, -2.0, 1.01]
+    pc_s = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(src))
+    pc_t = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tgt))
+    ev = reg.evaluate_registration(pc_s, pc_t, 0.1, t)
+    want = np.asarray(reg.get_information_matrix_from_point_clouds(pc_s, pc_t, 0.1, t))
+    fit, rmse, n, info = evaluate_alignment(src, tgt, t, 0.1)
+    assert 0.3 < fit < 0.95  # some points beyond the distance
+    assert fit == pytest.approx(ev.fitness, rel=1e-12) and n == len(ev.correspondence_set)
+    assert rmse == pytest.approx(ev.inlier_rmse, rel=1e-9)
+    np.testing.assert_allclose(info, want, rtol=1e-9, atol=1e-9 * float(np.abs(want).max()))
+    assert evaluate_alignment(src, tgt + 100.0, t, 0.1) == (0.0, 0.0, 0, pytest.approx(np.zeros((6, 6))))
+
+
 @pytest.mark.parametrize("name", ["sim_b10m_o100", "sim_b30m_o100", "sim_b30m_o30"])
 def test_simulated_streets_far_apart_claim_success_only_when_right(name: str) -> None:
     """The benchmark's simulated streets with a short source scan 10-30 m from the target: wrong

@@ -36,7 +36,7 @@ __all__ = [
 FloatArray = NDArray[np.float64]
 
 # Stages a method may time, in pipeline order (besides "total", the whole call).
-STAGES = ("preprocess", "features", "matching", "global", "refine")
+STAGES = ("preprocess", "features", "matching", "global", "refine", "validate")
 
 
 @dataclass(frozen=True, eq=False)
