@@ -10,7 +10,9 @@ what rigid motion allows:
   source points matches the distance between their target points, in the spirit of SC2-PCR
   and max-clique methods). All three correspondences of a sample are pairwise compatible and
   the first is drawn with probability growing with its degree, so inlier ratios of 1 % and
-  below stay solvable where uniform sampling would need millions of samples.
+  below stay solvable where uniform sampling would need millions of samples. Its nodes
+  (:func:`graph_candidates`) are chosen by their compatibility with a random probe of the
+  correspondences as well as by feature quality.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ from .robust.sampling import ProsacSampler
 from .settings import Settings
 from .matching import Correspondences
 
-__all__ = ["CompatibilitySampler", "compatibility_graph", "estimate_global_transform"]
+__all__ = ["CompatibilitySampler", "compatibility_graph", "estimate_global_transform", "graph_candidates"]
 
 log = logging.getLogger(__name__)
 
@@ -61,10 +63,11 @@ def _compatible_row(sx, sy, sz, tx, ty, tz, i, tol2, tol4, row):  # pragma: no c
 
 @njit(cache=True)
 def _compatibility(src, tgt, tol):  # pragma: no cover - compiled
-    """The symmetric (M, M) boolean compatibility matrix and its CSR form (indptr, indices), in
-    one pass over full rows (twice the pair tests of a triangle, but each row vectorises: 4 ms
-    for 1,500 KITTI correspondences, against 16 ms for a triangle with square roots and a
-    second pass for the CSR)."""
+    """The symmetric (M, M) boolean compatibility matrix and its CSR form (indptr, int32
+    indices): full rows (twice the pair tests of a triangle, but each row vectorises), then
+    the neighbour lists by branch-free compaction into an array of the exact size. 4 ms for
+    1,500 KITTI correspondences, against 16 ms for a triangle with square roots and a second
+    pass for the CSR."""
     m = src.shape[0]
     dense = np.empty((m, m), dtype=np.bool_)
     sx, sy, sz = src[:, 0].copy(), src[:, 1].copy(), src[:, 2].copy()
@@ -72,22 +75,18 @@ def _compatibility(src, tgt, tol):  # pragma: no cover - compiled
     tol2 = tol * tol
     tol4 = tol2 * tol2
     indptr = np.zeros(m + 1, dtype=np.int64)
-    cap = 16 * m
-    indices = np.empty(cap, dtype=np.int64)
     for i in range(m):
         row = dense[i]
         _compatible_row(sx, sy, sz, tx, ty, tz, i, tol2, tol4, row)
+        indptr[i + 1] = indptr[i] + np.count_nonzero(row)
+    indices = np.empty(indptr[m] + 1, dtype=np.int32)  # one spare slot: compaction writes past a row's end
+    for i in range(m):
+        row = dense[i]
         pos = indptr[i]
-        if pos + m > cap:  # room for a full row
-            cap = max(2 * cap, pos + m)
-            grown = np.empty(cap, dtype=np.int64)
-            grown[:pos] = indices[:pos]
-            indices = grown
-        for j in range(m):  # branch-free compaction
+        for j in range(m):
             indices[pos] = j
             pos += row[j]
-        indptr[i + 1] = pos
-    return dense, indptr, indices[: indptr[m]].copy()
+    return dense, indptr, indices[: indptr[m]]
 
 
 def compatibility_graph(source_points: Any, target_points: Any, tolerance: float) -> tuple[IntArray, IntArray]:
@@ -105,13 +104,71 @@ def compatibility_graph(source_points: Any, target_points: Any, tolerance: float
     if not math.isfinite(tolerance) or tolerance <= 0:
         msg = f"tolerance must be positive and finite, got {tolerance}"
         raise InvalidInputError(msg)
-    # one pass over the pairs into a dense matrix (M^2 bytes: 2 MB for the default 1,500)
+    # a dense matrix first (M^2 bytes: 2 MB for the default 1,500)
     _, indptr, indices = _graph(src, tgt, float(tolerance))
-    return indptr, indices
+    return indptr, indices.astype(np.int64)
 
 
-def _graph(src: FloatArray, tgt: FloatArray, tolerance: float) -> tuple[NDArray[np.bool_], IntArray, IntArray]:
-    """The dense compatibility matrix and its CSR form (validated input)."""
+@njit(cache=True, fastmath=True)
+def _compatible_counts(src, tgt, probe, tol):  # pragma: no cover - compiled
+    """For each of the (M, 3) correspondences, how many of the ``probe`` correspondences
+    (indices) it is compatible with (itself included when probed)."""
+    k = probe.shape[0]
+    px, py, pz = src[probe, 0].copy(), src[probe, 1].copy(), src[probe, 2].copy()
+    qx, qy, qz = tgt[probe, 0].copy(), tgt[probe, 1].copy(), tgt[probe, 2].copy()
+    out = np.zeros(src.shape[0], dtype=np.int64)
+    tol2 = tol * tol
+    tol4 = tol2 * tol2
+    for i in range(src.shape[0]):
+        a0, a1, a2, b0, b1, b2 = src[i, 0], src[i, 1], src[i, 2], tgt[i, 0], tgt[i, 1], tgt[i, 2]
+        count = 0
+        for j in range(k):  # the test of _compatible_row
+            u0, u1, u2 = px[j] - a0, py[j] - a1, pz[j] - a2
+            v0, v1, v2 = qx[j] - b0, qy[j] - b1, qz[j] - b2
+            a = u0 * u0 + u1 * u1 + u2 * u2
+            b = v0 * v0 + v1 * v1 + v2 * v2
+            ssum = a + b
+            d = a - b
+            if (ssum <= tol2) | (d * d + tol4 <= 2.0 * tol2 * ssum):
+                count += 1
+        out[i] = count
+    return out
+
+
+def graph_candidates(source_points: FloatArray, target_points: FloatArray, quality: Any, tolerance: float,
+                     size: int, rng: np.random.Generator, probes: int = 500,
+                     by_quality_share: float = 0.5) -> IntArray:
+    """The ``size`` correspondences (sorted indices) that form the compatibility graph: the
+    most compatible with ``probes`` correspondences drawn at random (an estimate of each one's
+    degree in the full graph, at ``probes / M`` of its cost; ties broken by ``quality``), and,
+    for ``by_quality_share`` of them, the best by ``quality`` among the rest.
+
+    Inliers are compatible with every inlier drawn and outliers only by chance, so the degree
+    estimate ranks inliers first where feature quality cannot: on the 3DMatch pairs and their
+    crops the 1,500 most compatible held 2-10x the inliers of the 1,500 best by FPFH quality
+    (192 of 212 against 21 on one), on a 30 % KITTI crop all of them. On simulated streets,
+    whose ground-plane matches are compatible with many others, the degree alone (1,000 nodes)
+    gave 40 of 60 trusted right poses where quality alone had given 42; half of each (1,500
+    nodes) gave 41, and all three 50 % 3DMatch crops where quality alone gave one."""
+    m = source_points.shape[0]
+    if m <= size:
+        return np.arange(m, dtype=np.int64)
+    probe = np.sort(rng.choice(m, size=min(probes, m), replace=False)).astype(np.int64)
+    counts = _compatible_counts(source_points, target_points, probe, float(tolerance))
+    q = np.asarray(quality, dtype=np.float64)
+    by_degree = np.lexsort((-q, -counts))
+    if by_quality_share <= 0.0:
+        return np.sort(by_degree[:size]).astype(np.int64)
+    keep = np.zeros(m, dtype=bool)
+    keep[by_degree[: size - int(round(by_quality_share * size))]] = True
+    by_quality = np.argsort(-q, kind="stable")
+    rest = by_quality[~keep[by_quality]]
+    keep[rest[: size - int(keep.sum())]] = True
+    return np.flatnonzero(keep).astype(np.int64)
+
+
+def _graph(src: FloatArray, tgt: FloatArray, tolerance: float) -> tuple[NDArray[np.bool_], IntArray, NDArray[np.int32]]:
+    """The dense compatibility matrix and its CSR form, int32 indices (validated input)."""
     return _compatibility(np.ascontiguousarray(src), np.ascontiguousarray(tgt), float(tolerance))
 
 
@@ -220,8 +277,8 @@ class CompatibilitySampler(Settings):
     ``tolerance`` the length difference two compatible pairs may have (about twice the inlier
     threshold, as the noise of both ends adds up). Seeds are drawn with probability
     proportional to ``degree ** degree_power``. ``candidates`` (indices into the M rows)
-    restricts the graph, which costs O(len(candidates)^2), to those rows (e.g. the best by
-    feature quality); hypotheses are still scored on all M. Its stopping bound uses the
+    restricts the graph, which costs O(len(candidates)^2), to those rows (e.g. those of
+    :func:`graph_candidates`); hypotheses are still scored on all M. Its stopping bound uses the
     probability that its own draws are all inliers, estimated on the best model's inliers.
     """
 
@@ -281,8 +338,9 @@ def estimate_global_transform(
     * ``"auto"`` (default): uniform sampling with the edge-length test and SPRT for at most
       ``uniform_iterations`` samples; if that does not reach the confidence bound (a low
       inlier ratio), the compatibility-guided sampler takes over;
-    * ``"compatibility"``: sampling from the compatibility graph of the ``graph_size`` best
-      correspondences by quality;
+    * ``"compatibility"``: sampling from the compatibility graph of ``graph_size``
+      correspondences (:func:`graph_candidates`: the most compatible with a random probe of
+      them, and the best by quality);
     * ``"prosac"`` (ordered by quality) or ``"uniform"``.
 
     The result's ``inliers`` index ``correspondences``.
@@ -322,9 +380,8 @@ def estimate_global_transform(
             return first
     if sampler == "prosac":
         return run(ProsacSampler(quality=correspondences.quality), max_iterations)
-    best = np.argsort(-np.asarray(correspondences.quality), kind="stable")[:graph_size]
-    graph = CompatibilitySampler(source_points=cs, target_points=ct, tolerance=2.0 * threshold,
-                                 candidates=np.sort(best))
+    best = graph_candidates(cs, ct, correspondences.quality, 2.0 * threshold, graph_size, rng)
+    graph = CompatibilitySampler(source_points=cs, target_points=ct, tolerance=2.0 * threshold, candidates=best)
     try:
         second = run(graph, max_iterations)
     except (InvalidInputError, NoConsensusError):  # no compatible triple / no consensus in the graph

@@ -81,12 +81,17 @@ class GlobalConfig(Settings):
     max_iterations: int = Field(100_000, ge=1)
     time_budget: float | None = Field(None, gt=0)
     max_correspondences: int = Field(8000, ge=3)  # the best by quality are kept
-    # the best by quality form the compatibility graph: on the 3DMatch pairs and their crops 1,500
-    # solved what 2,500 did in 30-40 % less time; 1,000 lost a sparse pair
+    # the compatibility graph's nodes (global_registration.graph_candidates: half the most
+    # compatible with 500 random correspondences, half the best by feature quality). Over the
+    # benchmark's 36 real and 60 simulated runs 1,500 gave 74 trusted right poses, 1,000 gave 72
+    # (a median global stage of 17 ms against 15 ms on the real runs)
     graph_size: int = Field(1500, ge=3)
     # "auto": uniform sampling first, this long (the real pairs the uniform sampler solves stop
-    # within 1,200; the rest is time lost before the graph sampler on 1 % inlier pairs)
-    uniform_iterations: int = Field(5_000, ge=1)
+    # within 1,200; the rest is time lost before the graph sampler on low inlier ratios)
+    uniform_iterations: int = Field(2_000, ge=1)
+    # global estimates more per scale when a pose does not validate, each on the correspondences
+    # that no pose tried so far explains
+    alternatives: int = Field(1, ge=0)
 
 
 class RefineConfig(Settings):
@@ -126,11 +131,12 @@ class ValidationConfig(Settings):
     # A rival: the global estimate run again on the correspondences the accepted pose does not
     # explain. One that explains at least this share of the accepted pose's global inliers, at a
     # pose more than max_refine_rotation_deg or rival_separation voxels away, and that after ICP
-    # keeps this share of the accepted pose's fitness (and min_fitness) and final inliers, makes
-    # the scene ambiguous: the result is not trusted (a two-fold symmetric scene, whichever turn
-    # comes out; a simulated street seen 30 m apart whose pose 9 degrees and 17 m off passed every
-    # other check). None: no rival is sought. The real pairs' rivals had 0.05-0.62 of the raw
-    # agreement.
+    # keeps this share of the accepted pose's fitness, makes the scene
+    # ambiguous: the result is not trusted (a two-fold symmetric scene, whichever turn comes out;
+    # simulated streets seen 30 m apart whose poses 9 degrees and 17 m, or 180 degrees, off passed
+    # every other check). None: no rival is sought. The real pairs' rivals had 0.05-0.62 of the
+    # raw agreement, except a 50 % 3DMatch crop's (0.89-0.94), which fell to 0.6 of the right
+    # pose's fitness under ICP.
     max_rival_ratio: float | None = Field(0.8, gt=0, le=1)
     rival_separation: float = Field(3.0, gt=0)  # voxels of the scale the estimate came from
 
@@ -634,17 +640,53 @@ def _attempt(level: _Scale, fine: _Scale, cfg: RegistrationConfig, timings: dict
 
     src_d, tgt_d = level.points("source"), level.points("target")
     vis.downsampled(level.voxel, src_d, tgt_d)
-    t0 = time.perf_counter()
-    try:
-        glob = estimate_global_transform(src_d, tgt_d, corr, gcfg.threshold * level.voxel, sampler=gcfg.sampler,
-                                         edge_length_ratio=gcfg.edge_length_ratio, confidence=gcfg.confidence,
-                                         max_iterations=gcfg.max_iterations, time_budget=gcfg.time_budget,
-                                         graph_size=gcfg.graph_size, uniform_iterations=gcfg.uniform_iterations,
-                                         seed=cfg.seed)
-    except (NoConsensusError, InvalidInputError) as exc:
+    # The global estimate, and when its pose does not validate, up to gcfg.alternatives more on
+    # the correspondences no pose tried so far explains (on a 30 % 3DMatch crop a pose that lays
+    # the floor on the floor explains more matches than the right one).
+    pool = np.arange(n_corr)
+    rejected: list[dict[str, Any]] = []
+    result: RegistrationResult | None = None
+    for k in range(1 + gcfg.alternatives):
+        tried = dict(diag)
+        cand = corr if k == 0 else Correspondences(corr.source_idx[pool], corr.target_idx[pool],
+                                                    corr.distance[pool], corr.quality[pool])
+        t0 = time.perf_counter()
+        try:
+            glob = estimate_global_transform(src_d, tgt_d, cand, gcfg.threshold * level.voxel,
+                                             sampler=gcfg.sampler, edge_length_ratio=gcfg.edge_length_ratio,
+                                             confidence=gcfg.confidence, max_iterations=gcfg.max_iterations,
+                                             time_budget=gcfg.time_budget, graph_size=gcfg.graph_size,
+                                             uniform_iterations=gcfg.uniform_iterations, seed=cfg.seed)
+        except (NoConsensusError, InvalidInputError) as exc:
+            _add_time(timings, "global", t0)
+            if result is None:
+                return failed(f"global estimation: {exc}", n_corr)
+            break
         _add_time(timings, "global", t0)
-        return failed(f"global estimation: {exc}", n_corr)
-    _add_time(timings, "global", t0)
+        result = _hypothesis(level, fine, cfg, timings, tried, vis, corr, glob)
+        if result.success:
+            break
+        rejected.append({"global_inliers": glob.num_inliers, "failure": tried.get("failure")})
+        explained = _agreeing(src_d, tgt_d, corr, np.asarray(glob.transformation), gcfg.threshold * level.voxel)
+        pool = pool[~explained[pool]]
+        if pool.size < 3:
+            break
+    assert result is not None
+    diag.clear()
+    diag.update(result.diagnostics)
+    if len(rejected) > (0 if result.success else 1):
+        diag["rejected_poses"] = rejected if result.success else rejected[:-1]
+    return _result(result.transformation, result.fitness, result.inlier_rmse, result.num_correspondences,
+                   result.num_inliers, result.success, result.information, {}, dict(diag))
+
+
+def _hypothesis(level: _Scale, fine: _Scale, cfg: RegistrationConfig, timings: dict[str, float],
+                diag: dict[str, Any], vis: Visualizer, corr: Correspondences, glob: RansacResult) -> RegistrationResult:
+    """ICP from the global estimate ``glob`` and the validation of its refined pose against all
+    of the attempt's correspondences ``corr``; ``diag`` gets what they found."""
+    gcfg = cfg.global_
+    n_corr = len(corr)
+    src_d, tgt_d = level.points("source"), level.points("target")
     t_glob = np.array(glob.transformation)
     diag["global"] = glob.summary()
     diag["global_inliers"] = glob.num_inliers
@@ -690,8 +732,11 @@ def _attempt(level: _Scale, fine: _Scale, cfg: RegistrationConfig, timings: dict
                 t_r, fit_r, _, _, _ = _refine(level, fine, t_rival, cfg.refine, {}, None)
                 inliers_r = int(_agreeing(src_d, tgt_d, corr, t_r, dist).sum())
                 rival.update(refined_fitness=round(float(fit_r), 4), refined_inliers=inliers_r)
-                rival["ambiguous"] = bool(fit_r >= max(val.min_fitness, val.max_rival_ratio * fit)
-                                          and inliers_r >= val.max_rival_ratio * final_inliers)
+                # (by fitness alone, whether or not the rival reaches min_fitness itself: a
+                # simulated street's twin 5.9 m along it kept 0.98 of the fitness but 0.66 of the
+                # inliers, another street's rival 0.87 of the fitness at 0.295, and the wrong pose
+                # of each pair was trusted while the rival had to pass both)
+                rival["ambiguous"] = bool(fit_r >= val.max_rival_ratio * fit)
             diag["rival"] = rival
             checks["unambiguous"] = not rival["ambiguous"]
     diag["checks"] = checks
@@ -727,8 +772,16 @@ def _rival(src_d: FloatArray, tgt_d: FloatArray, corr: Correspondences, t_glob: 
         return None
     others = Corr(corr.source_idx[rest], corr.target_idx[rest], corr.distance[rest], corr.quality[rest])
     budget = max(glob.num_iterations, 1000)
+    sampler = gcfg.sampler
+    if glob.sampler == "UniformSampler" and gcfg.sampler in ("auto", "uniform"):
+        # The accepted pose came from uniform samples. A rival worth the name explains at least
+        # max_rival_ratio of its inliers among fewer correspondences, so uniform samples find it
+        # within 1 / max_rival_ratio^3 times the samples the accepted pose took (about 2x), at
+        # the same confidence: no compatibility graph is needed (10 of 20 ms on KITTI).
+        sampler = "uniform"
+        budget = max(math.ceil(glob.num_iterations / val.max_rival_ratio**3), 1000)
     try:
-        found = estimate_global_transform(src_d, tgt_d, others, gcfg.threshold * voxel, sampler=gcfg.sampler,
+        found = estimate_global_transform(src_d, tgt_d, others, gcfg.threshold * voxel, sampler=sampler,
                                           edge_length_ratio=gcfg.edge_length_ratio, confidence=gcfg.confidence,
                                           max_iterations=budget, time_budget=gcfg.time_budget,
                                           graph_size=gcfg.graph_size,

@@ -69,6 +69,23 @@ def test_time_budget_returns_the_best_so_far() -> None:
     assert r.elapsed < 2.0
 
 
+def test_sprt_lowers_its_guesses_while_every_hypothesis_is_rejected() -> None:
+    """While no hypothesis passes, SPRT's epsilon guess halves and delta stays at most half of
+    it, even when the rejected hypotheses' own inliers (good ones among them) put the estimate
+    of delta high: epsilon once stopped at twice that estimate, and a 1 % inlier problem had
+    every one of 98,845 hypotheses rejected."""
+    from registration.robust.verification import Sprt
+
+    state = Sprt().start()
+    assert state.epsilon == 0.02
+    for _ in range(6):
+        state.update(0.0, rejected_inliers=500, rejected_evaluated=50_000, all_rejected=True)  # 1 % of them inliers
+        assert state.delta <= 0.5 * state.epsilon
+    assert state.epsilon < 0.001
+    state.update(0.01, 0, 0)  # a model passed: epsilon follows it again
+    assert state.epsilon == 0.01
+
+
 def test_sprt_evaluates_far_fewer_points_with_the_same_answer() -> None:
     s = synthetic.plane_points(100_000, 0.8, 0.01, seed=25)
     plain = ransac(s.data, Plane(), 0.03, verifier=None, seed=3)

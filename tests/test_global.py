@@ -137,6 +137,32 @@ def test_graph_on_the_best_candidates_scores_all_correspondences() -> None:
     assert r.num_inliers >= 0.95 * s.inlier_mask.sum()  # inliers outside the graph are counted too
 
 
+def test_graph_candidates_rank_inliers_first_whatever_the_feature_quality() -> None:
+    """The graph's candidates are the correspondences most compatible with a random probe of
+    them (inliers agree with every inlier probed), not the best by feature quality: with a
+    quality that favours the outliers the 1 % of inliers still make the graph, and the estimate
+    finds the pose through it."""
+    from registration.global_registration import graph_candidates
+
+    n = 6000
+    s = synthetic.correspondences(n, 0.99, 0.01, extent=20.0, seed=11)
+    quality = np.where(s.inlier_mask, 0.0, 1.0)  # every outlier looks better than every inlier
+    src, tgt = s.data[:, :3], s.data[:, 3:]
+    picked = graph_candidates(src, tgt, quality, 0.08, 600, np.random.default_rng(0))
+    assert picked.shape == (600,) and np.all(np.diff(picked) > 0)
+    inl = s.inlier_mask.sum()
+    assert s.inlier_mask[picked].sum() >= 0.9 * inl, (s.inlier_mask[picked].sum(), inl)
+    assert not s.inlier_mask[np.argsort(-quality, kind="stable")[:600]].any()
+    again = graph_candidates(src, tgt, quality, 0.08, 600, np.random.default_rng(0))
+    np.testing.assert_array_equal(picked, again)  # seeded: the same probe, the same candidates
+    np.testing.assert_array_equal(graph_candidates(src[:500], tgt[:500], quality[:500], 0.08, 600,
+                                                   np.random.default_rng(0)), np.arange(500))
+    corr = Correspondences(np.arange(n), np.arange(n), np.zeros(n), quality)
+    for seed in range(8):  # (seed 2 once met SPRT's deadlock: see test_engine)
+        r = estimate_global_transform(src, tgt, corr, 0.04, seed=seed, sampler="compatibility", graph_size=600)
+        assert_pose_close(r.transformation, s.model, rot_deg=0.5, trans=0.03)
+
+
 def test_global_estimate_errors() -> None:
     s = synthetic.correspondences(100, 0.5, 0.01, seed=5)
     with pytest.raises(InvalidInputError, match=r"at least 3 correspondences, got 2"):

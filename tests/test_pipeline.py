@@ -204,9 +204,10 @@ def test_align_bad_input_exits_2(tmp_path: Path, args: list[str], pattern: str) 
     assert pattern in out.stderr
 
 
-# (pair, share of the source kept, displacements that must be solved): measured 2/3, 0/3, 0/3
+# (pair, share of the source kept, displacements that must be solved): measured 3/3 (2/3 before
+# the second global estimate per scale), 0/3, 0/3
 @pytest.mark.parametrize(("name", "share", "min_solved"),
-                         [("3dmatch_4_0", 0.5, 2), ("3dmatch_6_0", 0.5, 0), ("3dmatch_4_0", 0.3, 0)])
+                         [("3dmatch_4_0", 0.5, 3), ("3dmatch_6_0", 0.5, 0), ("3dmatch_4_0", 0.3, 0)])
 def test_success_is_only_claimed_when_right_on_a_hard_partial_overlap(pairs: dict[str, Pair], name: str,
                                                                       share: float, min_solved: int) -> None:
     """Part of an indoor fragment (by x in its own frame): the pipeline does not solve every

@@ -77,13 +77,17 @@ class SprtState:
         """After a batch: follow the best model's inlier ratio and the rejected ones' ratio.
 
         ``all_rejected`` says no hypothesis has passed yet: the guess of ``epsilon`` was too
-        high for this data, so it is halved (down to twice ``delta``).
+        high for this data, so it is halved, and ``delta`` kept at most half of it. (Halving
+        ``epsilon`` only down to twice ``delta`` deadlocked: the rejected good hypotheses raise
+        the estimate of ``delta``, which then held ``epsilon`` up, and every one of 98,845
+        hypotheses of a 1 % inlier problem was rejected.)
         """
         self._rej_inliers += rejected_inliers
         self._rej_evaluated += rejected_evaluated
         changed = False
-        if all_rejected and self.epsilon > 2.0 * self.delta * 1.01:
-            self.epsilon = max(0.5 * self.epsilon, 2.0 * self.delta)
+        if all_rejected and self.epsilon > 1e-6:
+            self.epsilon = 0.5 * self.epsilon
+            self.delta = min(self.delta, 0.5 * self.epsilon)
             changed = True
         if best_inlier_ratio > self.epsilon:
             self.epsilon = min(best_inlier_ratio, 1 - 1e-9)
