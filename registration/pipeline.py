@@ -83,8 +83,9 @@ class GlobalConfig(Settings):
     max_correspondences: int = Field(8000, ge=3)  # the best by quality are kept
     # the compatibility graph's nodes (global_registration.graph_candidates: half the most
     # compatible with 500 random correspondences, half the best by feature quality). Over the
-    # benchmark's 36 real and 60 simulated runs 1,500 gave 74 trusted right poses, 1,000 gave 72
-    # (a median global stage of 17 ms against 15 ms on the real runs)
+    # benchmark's 36 real and 60 simulated runs (before the second estimate per scale) 1,500
+    # gave 74 trusted right poses, 1,000 gave 72; the global stage's median on the real runs
+    # was 17 ms against 15 ms
     graph_size: int = Field(1500, ge=3)
     # "auto": uniform sampling first, this long (the real pairs the uniform sampler solves stop
     # within 1,200; the rest is time lost before the graph sampler on low inlier ratios)

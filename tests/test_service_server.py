@@ -155,11 +155,14 @@ def test_liveliness_tokens(client: RegistrationClient, service: Any) -> None:
     seen: list[str] = []
     sub = client.session.liveliness().declare_subscriber("srvtest/alive/**", lambda s: seen.append(str(s.key_expr)),
                                                          history=True)
+    want = sorted(f"srvtest/alive/{w}" for w in service.worker_ids)
     try:
-        assert wait_for(lambda: len(seen) == 2, 5.0)
+        # (a token can arrive twice, from the history and live: compared as a set; once, under
+        # the full suite's load, the exact count of 2 was not met within 5 s)
+        assert wait_for(lambda: sorted(set(seen)) == want, 10.0), seen
     finally:
         sub.undeclare()
-    assert sorted(seen) == sorted(f"srvtest/alive/{w}" for w in service.worker_ids)
+    assert sorted(set(seen)) == want
 
 
 def test_worker_key(client: RegistrationClient, service: Any) -> None:
