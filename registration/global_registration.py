@@ -122,7 +122,7 @@ def _compatible_counts(src, tgt, probe, tol):  # pragma: no cover - compiled
     for i in range(src.shape[0]):
         a0, a1, a2, b0, b1, b2 = src[i, 0], src[i, 1], src[i, 2], tgt[i, 0], tgt[i, 1], tgt[i, 2]
         count = 0
-        for j in range(k):  # the test of _compatible_row
+        for j in range(k):  # _compatible_row's test, written out: sharing that kernel made this 1.5-2x slower
             u0, u1, u2 = px[j] - a0, py[j] - a1, pz[j] - a2
             v0, v1, v2 = qx[j] - b0, qy[j] - b1, qz[j] - b2
             a = u0 * u0 + u1 * u1 + u2 * u2
@@ -150,12 +150,21 @@ def graph_candidates(source_points: FloatArray, target_points: FloatArray, quali
     whose ground-plane matches are compatible with many others, the degree alone (1,000 nodes)
     gave 40 of 60 trusted right poses where quality alone had given 42; half of each (1,500
     nodes) gave 41, and all three 50 % 3DMatch crops where quality alone gave one."""
-    m = source_points.shape[0]
+    src = validate_points(source_points, (3,), "source_points")
+    tgt = validate_points(target_points, (3,), "target_points")
+    m = src.shape[0]
+    q = np.asarray(quality, dtype=np.float64)
+    if tgt.shape[0] != m or q.shape != (m,):
+        msg = f"graph_candidates needs {m} target points and qualities, got {tgt.shape[0]} and {q.shape}"
+        raise InvalidInputError(msg)
+    if not (math.isfinite(tolerance) and tolerance > 0) or size < 1 or probes < 1 or not 0.0 <= by_quality_share <= 1.0:
+        msg = (f"graph_candidates needs tolerance > 0, size >= 1, probes >= 1 and by_quality_share in "
+               f"[0, 1], got {tolerance}, {size}, {probes} and {by_quality_share}")
+        raise InvalidInputError(msg)
     if m <= size:
         return np.arange(m, dtype=np.int64)
     probe = np.sort(rng.choice(m, size=min(probes, m), replace=False)).astype(np.int64)
-    counts = _compatible_counts(source_points, target_points, probe, float(tolerance))
-    q = np.asarray(quality, dtype=np.float64)
+    counts = _compatible_counts(src, tgt, probe, float(tolerance))
     by_degree = np.lexsort((-q, -counts))
     if by_quality_share <= 0.0:
         return np.sort(by_degree[:size]).astype(np.int64)

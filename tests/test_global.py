@@ -157,6 +157,10 @@ def test_graph_candidates_rank_inliers_first_whatever_the_feature_quality() -> N
     np.testing.assert_array_equal(picked, again)  # seeded: the same probe, the same candidates
     np.testing.assert_array_equal(graph_candidates(src[:500], tgt[:500], quality[:500], 0.08, 600,
                                                    np.random.default_rng(0)), np.arange(500))
+    with pytest.raises(InvalidInputError, match="by_quality_share"):
+        graph_candidates(src, tgt, quality, 0.08, 600, np.random.default_rng(0), by_quality_share=1.5)
+    with pytest.raises(InvalidInputError, match="qualities"):
+        graph_candidates(src, tgt, quality[:10], 0.08, 600, np.random.default_rng(0))
     corr = Correspondences(np.arange(n), np.arange(n), np.zeros(n), quality)
     for seed in range(8):  # (seed 2 once met SPRT's deadlock: see test_engine)
         r = estimate_global_transform(src, tgt, corr, 0.04, seed=seed, sampler="compatibility", graph_size=600)
