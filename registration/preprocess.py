@@ -85,7 +85,7 @@ def drop_nonfinite(points: Any) -> tuple[FloatArray, BoolArray]:
         msg = "points is empty (0 rows); need at least 1 point"
         raise InvalidInputError(msg)
     if np.isfinite(arr).all():  # the common case: 0.2 ms for 124,000 points, row-wise 2.7 ms
-        return np.ascontiguousarray(arr), np.ones(arr.shape[0], dtype=bool)
+        return arr.copy(), np.ones(arr.shape[0], dtype=bool)  # a new array, as arr[mask] is
     mask = np.isfinite(arr).all(axis=1)
     kept = int(mask.sum())
     if kept == 0:
