@@ -42,22 +42,25 @@ IntArray = NDArray[np.int64]
 FloatArray = NDArray[np.float64]
 
 
+@njit(cache=True, fastmath=True, inline="always")
+def _keeps_length(u0, u1, u2, v0, v1, v2, tol2, tol4):  # pragma: no cover - compiled
+    """Whether source offset ``u`` and target offset ``v`` of two correspondences keep their
+    length, ``| |u| - |v| | <= tol``, without a square root, so that loops over it vectorise.
+    With ``A = |u|^2`` and ``B = |v|^2`` the test is ``A + B - tol^2 <= 2 sqrt(AB)``: true when
+    the left side is at most 0, else equivalent to its square, ``(A - B)^2 + tol^4 <= 2 tol^2 (A + B)``."""
+    a = u0 * u0 + u1 * u1 + u2 * u2
+    b = v0 * v0 + v1 * v1 + v2 * v2
+    s = a + b
+    d = a - b
+    return (s <= tol2) | (d * d + tol4 <= 2.0 * tol2 * s)
+
+
 @njit(cache=True, fastmath=True)
 def _compatible_row(sx, sy, sz, tx, ty, tz, i, tol2, tol4, row):  # pragma: no cover - compiled
-    """``row[j]``: whether correspondences i and j keep their length,
-    ``| |s_i - s_j| - |t_i - t_j| | <= tol``, without a square root, so that the loop vectorises.
-    With ``A = |s_i - s_j|^2`` and ``B = |t_i - t_j|^2`` the test is ``A + B - tol^2 <= 2 sqrt(AB)``:
-    true when the left side is at most 0, else equivalent to its square,
-    ``(A - B)^2 + tol^4 <= 2 tol^2 (A + B)``."""
+    """``row[j]``: whether correspondences i and j keep their length (:func:`_keeps_length`)."""
     a0, a1, a2, b0, b1, b2 = sx[i], sy[i], sz[i], tx[i], ty[i], tz[i]
     for j in range(sx.shape[0]):
-        u0, u1, u2 = sx[j] - a0, sy[j] - a1, sz[j] - a2
-        v0, v1, v2 = tx[j] - b0, ty[j] - b1, tz[j] - b2
-        a = u0 * u0 + u1 * u1 + u2 * u2
-        b = v0 * v0 + v1 * v1 + v2 * v2
-        s = a + b
-        d = a - b
-        row[j] = (s <= tol2) | (d * d + tol4 <= 2.0 * tol2 * s)
+        row[j] = _keeps_length(sx[j] - a0, sy[j] - a1, sz[j] - a2, tx[j] - b0, ty[j] - b1, tz[j] - b2, tol2, tol4)
     row[i] = False
 
 
@@ -122,14 +125,8 @@ def _compatible_counts(src, tgt, probe, tol):  # pragma: no cover - compiled
     for i in range(src.shape[0]):
         a0, a1, a2, b0, b1, b2 = src[i, 0], src[i, 1], src[i, 2], tgt[i, 0], tgt[i, 1], tgt[i, 2]
         count = 0
-        for j in range(k):  # _compatible_row's test, written out: sharing that kernel made this 1.5-2x slower
-            u0, u1, u2 = px[j] - a0, py[j] - a1, pz[j] - a2
-            v0, v1, v2 = qx[j] - b0, qy[j] - b1, qz[j] - b2
-            a = u0 * u0 + u1 * u1 + u2 * u2
-            b = v0 * v0 + v1 * v1 + v2 * v2
-            ssum = a + b
-            d = a - b
-            if (ssum <= tol2) | (d * d + tol4 <= 2.0 * tol2 * ssum):
+        for j in range(k):
+            if _keeps_length(px[j] - a0, py[j] - a1, pz[j] - a2, qx[j] - b0, qy[j] - b1, qz[j] - b2, tol2, tol4):
                 count += 1
         out[i] = count
     return out
