@@ -93,8 +93,9 @@ def _read_npy(path: Path) -> NDArray[np.float64]:
                 raise ValueError(f"format version {version[0]}.{version[1]} is not 1.0, 2.0 or 3.0")
             shape, _, dtype = _NPY_HEADERS[version](fh)
             avail = size - fh.tell()
-    except (ValueError, SyntaxError, tokenize.TokenError, RecursionError, OSError, EOFError) as exc:
-        # numpy parses the header with ast, and a header ast refuses again with tokenize
+    except (ValueError, SyntaxError, TypeError, tokenize.TokenError, RecursionError, OSError, EOFError) as exc:
+        # numpy parses the header with ast, and a header ast refuses again with tokenize; a header
+        # dict whose keys mix types makes numpy's sorted(d.keys()) raise TypeError
         msg = f"{path}: not a readable .npy array (header: {type(exc).__name__}: {str(exc)[:200]})"
         raise InvalidInputError(msg) from None
     if any(not 0 <= d < 2**63 for d in shape):  # numpy counts the elements in int64

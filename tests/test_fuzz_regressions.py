@@ -54,6 +54,10 @@ NPY_ZIP_ARCHIVE = _b64(
     "UEsFBlBZAQB2BXsnZGVzY3InOiAnPGYsIzMpLCB9AAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAICAgICAgICDh39/fICAg"
     "ICAgICAgICAgICAgICAjICAgCgAACQAAAOA/AAD0vwAAAIUAAAhA"
 )  # 111 bytes
+NPY_HEADER_MIXED_KEYS = _b64(
+    "k05VTVBZAQB2AHsnZGVzY3InOiAnPGY4JywgJ2ZvcnRyYW5fb3JkZXInOjEwMDAwMDAwMDAwMCwgMzogKDAsIDMpLCB9ICAg"
+    "ICAgICAgICAgICAgICAgICAgICAgICAgICAgICAgICAgICAgICAgICAgICAgICAgICAgICAgIAoAAAAAAADgPwAAACAnPGYAAAAAAAhA"
+)  # 150 bytes
 NPY_HEADER_TOKENIZE = _b64(
     "k05VTVBZAQB2AHsnZGVzY3InOiAnPGY4JywgJ2ZvcnRyYW5fb3JkZXInOiBGYWxzZSwgJ3MgMyksIH0gICAgICAgICAgICAg"
     "ICAgICAgICAgICAgICAgICAgICAgICAgICAgICAgICAgICAgICAgICAgICAgCgAAAAAAAOA/AAAAAAAA9L8AAAAAAAAIQA=="
@@ -169,6 +173,13 @@ def test_npy_that_is_a_zip_archive(tmp_path: Path) -> None:
     with pytest.raises(InvalidInputError,
                        match=r"not a \.npy file \(starts with b'PK\\x05\\x06PY', .*zip archive"):
         read_points(_write(tmp_path, "a.npy", NPY_ZIP_ARCHIVE))
+
+
+def test_npy_header_whose_keys_mix_types(tmp_path: Path) -> None:
+    """fuzzer (points_npy): a header dict with an int key (``3: (0, 3)``) made numpy's
+    ``sorted(d.keys())`` raise TypeError, which escaped."""
+    with pytest.raises(InvalidInputError, match=r"not a readable \.npy array \(header: TypeError"):
+        read_points(_write(tmp_path, "a.npy", NPY_HEADER_MIXED_KEYS))
 
 
 def test_npy_header_that_tokenize_cannot_read(tmp_path: Path) -> None:
