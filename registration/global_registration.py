@@ -64,32 +64,37 @@ def _compatible_row(sx, sy, sz, tx, ty, tz, i, tol2, tol4, row):  # pragma: no c
     row[i] = False
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def _compatibility(src, tgt, tol):  # pragma: no cover - compiled
     """The symmetric (M, M) boolean compatibility matrix and its CSR form (indptr, int32
-    indices): full rows (twice the pair tests of a triangle, but each row vectorises), then
-    the neighbour lists by branch-free compaction into an array of the exact size. 4 ms for
-    1,500 KITTI correspondences, against 16 ms for a triangle with square roots and a second
-    pass for the CSR."""
+    indices): full rows (twice the pair tests of a triangle, but each row vectorises), one
+    thread per row, then the neighbour lists by branch-free compaction into an array of the
+    exact size, again one thread per row. The result does not depend on the threads."""
     m = src.shape[0]
     dense = np.empty((m, m), dtype=np.bool_)
     sx, sy, sz = src[:, 0].copy(), src[:, 1].copy(), src[:, 2].copy()
     tx, ty, tz = tgt[:, 0].copy(), tgt[:, 1].copy(), tgt[:, 2].copy()
     tol2 = tol * tol
     tol4 = tol2 * tol2
-    indptr = np.zeros(m + 1, dtype=np.int64)
-    for i in range(m):
+    degree = np.empty(m, dtype=np.int64)
+    for i in prange(m):
         row = dense[i]
         _compatible_row(sx, sy, sz, tx, ty, tz, i, tol2, tol4, row)
-        indptr[i + 1] = indptr[i] + np.count_nonzero(row)
-    indices = np.empty(indptr[m] + 1, dtype=np.int32)  # one spare slot: compaction writes past a row's end
+        degree[i] = np.count_nonzero(row)
+    indptr = np.zeros(m + 1, dtype=np.int64)
     for i in range(m):
+        indptr[i + 1] = indptr[i] + degree[i]
+    indices = np.empty(indptr[m], dtype=np.int32)
+    for i in prange(m):
         row = dense[i]
         pos = indptr[i]
+        end = indptr[i + 1]
         for j in range(m):
+            if pos == end:  # past its last neighbour a write would land in the next row's slots
+                break
             indices[pos] = j
             pos += row[j]
-    return dense, indptr, indices[: indptr[m]]
+    return dense, indptr, indices
 
 
 def compatibility_graph(source_points: Any, target_points: Any, tolerance: float) -> tuple[IntArray, IntArray]:
@@ -112,17 +117,17 @@ def compatibility_graph(source_points: Any, target_points: Any, tolerance: float
     return indptr, indices.astype(np.int64)
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, fastmath=True, parallel=True)
 def _compatible_counts(src, tgt, probe, tol):  # pragma: no cover - compiled
     """For each of the (M, 3) correspondences, how many of the ``probe`` correspondences
-    (indices) it is compatible with (itself included when probed)."""
+    (indices) it is compatible with (itself included when probed); one thread per row."""
     k = probe.shape[0]
     px, py, pz = src[probe, 0].copy(), src[probe, 1].copy(), src[probe, 2].copy()
     qx, qy, qz = tgt[probe, 0].copy(), tgt[probe, 1].copy(), tgt[probe, 2].copy()
     out = np.zeros(src.shape[0], dtype=np.int64)
     tol2 = tol * tol
     tol4 = tol2 * tol2
-    for i in range(src.shape[0]):
+    for i in prange(src.shape[0]):
         a0, a1, a2, b0, b1, b2 = src[i, 0], src[i, 1], src[i, 2], tgt[i, 0], tgt[i, 1], tgt[i, 2]
         count = 0
         for j in range(k):
@@ -211,11 +216,15 @@ def _draw_compatible(cdf, indptr, indices, adjacent, seed, tries, out):  # pragm
                 break
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def _all_inlier_probability(prob, indptr, indices, inlier):  # pragma: no cover - compiled
-    """P(a drawn sample is all inliers) ~ sum over inlier seeds of P(seed) * P(2 inlier neighbours)."""
-    total = 0.0
-    for i in range(prob.shape[0]):
+    """P(a drawn sample is all inliers) ~ sum over inlier seeds of P(seed) * P(2 inlier neighbours).
+
+    The terms are computed one seed per thread and summed in seed order, so the result does not
+    depend on the threads."""
+    m = prob.shape[0]
+    term = np.zeros(m)
+    for i in prange(m):
         if not inlier[i] or prob[i] == 0.0:
             continue
         d = indptr[i + 1] - indptr[i]
@@ -223,9 +232,11 @@ def _all_inlier_probability(prob, indptr, indices, inlier):  # pragma: no cover 
             continue
         a = 0
         for e in range(indptr[i], indptr[i + 1]):
-            if inlier[indices[e]]:
-                a += 1
-        total += prob[i] * (a / d) * ((a - 1) / (d - 1))
+            a += inlier[indices[e]]
+        term[i] = prob[i] * (a / d) * ((a - 1) / (d - 1))
+    total = 0.0
+    for i in range(m):
+        total += term[i]
     return total
 
 
@@ -311,7 +322,8 @@ class CompatibilitySampler(Settings):
         if not math.isfinite(self.tolerance):
             msg = f"tolerance must be positive and finite, got {self.tolerance}"
             raise InvalidInputError(msg)
-        adjacent, indptr, indices = _graph(src[members], tgt[members], float(self.tolerance))
+        adjacent, indptr, indices = _graph(np.take(src, members, axis=0), np.take(tgt, members, axis=0),
+                                          float(self.tolerance))
         deg = np.diff(indptr).astype(np.float64)
         w = np.where(deg >= 2, deg, 0.0) ** self.degree_power
         if w.sum() <= 0:
@@ -364,8 +376,8 @@ def estimate_global_transform(
         msg = f"unknown sampler {sampler!r}; choose auto, compatibility, prosac or uniform"
         raise InvalidInputError(msg)
     rng = as_generator(seed)
-    cs = src[correspondences.source_idx]
-    ct = tgt[correspondences.target_idx]
+    cs = np.take(src, correspondences.source_idx, axis=0)  # 3x faster than fancy indexing
+    ct = np.take(tgt, correspondences.target_idx, axis=0)
     model = RigidTransform(edge_ratio=edge_length_ratio)
     arr = model.prepare(np.hstack([cs, ct]))
 

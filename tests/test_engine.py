@@ -177,6 +177,61 @@ def test_all_collinear_data_is_refused_for_a_plane() -> None:
         fit_plane(t * np.array([1.0, 2.0, 3.0]), 0.01)
 
 
+def test_spread_from_the_gram_matrix_equals_the_svd_and_falls_back_near_degeneracy() -> None:
+    from registration.robust.models import _spread
+
+    rng = np.random.default_rng(3)
+    cases = [
+        rng.uniform(-50, 50, size=(8000, 6)) + 1000.0,  # far from the origin: the mean is removed first
+        rng.normal(size=(300, 6)) * np.array([100.0, 1.0, 1e-3, 1.0, 1.0, 1.0]),  # 1e-5 of the largest
+        np.c_[rng.uniform(size=(50, 2)), np.zeros(50), rng.uniform(size=(50, 3))],  # coplanar source
+        np.c_[np.outer(np.linspace(0, 1, 40), [1.0, 2.0, 3.0]), rng.uniform(size=(40, 3))],  # collinear
+    ]
+    for data in cases:
+        for off in (0, 3):
+            block = data[:, off : off + 3]
+            want = np.linalg.svd(block - block.mean(axis=0), compute_uv=False)
+            sv, top = _spread(data, off, 3)
+            assert top == sv[0]
+            # relative to the largest: the degeneracy tests compare sv[1] and sv[2] to 1e-9 of it
+            np.testing.assert_allclose(sv, want, rtol=1e-7, atol=1e-12 * want[0])
+    flat = rng.normal(size=(100, 2)) * np.array([3.0, 0.5])  # the generic (not 3-column) path
+    np.testing.assert_allclose(_spread(flat)[0], np.linalg.svd(flat - flat.mean(axis=0), compute_uv=False),
+                               rtol=1e-10)
+    with pytest.raises(DegenerateDataError, match=r"all 40 source points are collinear"):
+        RigidTransform().prepare(cases[3])
+
+
+class _FixedBoundSampler:
+    """Uniform draws whose own stopping bound, asked every batch, is always ``bound``."""
+
+    has_own_bound = True
+    bound_each_batch = True
+
+    def __init__(self, bound: float) -> None:
+        self.bound = bound
+
+    def start(self, n: int, s: int, rng: np.random.Generator) -> _FixedBoundSampler:
+        self.n, self.s, self.rng = n, s, rng
+        return self
+
+    def draw(self, count: int) -> np.ndarray:
+        return np.stack([self.rng.choice(self.n, self.s, replace=False) for _ in range(count)])
+
+    def stopping_bound(self, inlier_mask: np.ndarray, confidence: float) -> float:
+        return self.bound
+
+
+def test_a_sampler_bound_asked_between_batches_ends_the_run_near_it() -> None:
+    s = synthetic.plane_points(2000, 0.5, 0.005, seed=24)
+    for bound in (1000, 1500, 3000):
+        r = ransac(s.data, Plane(), 0.02, sampler=_FixedBoundSampler(bound), local_optimizer=False, seed=0)
+        assert r.stop_reason is StopReason.CONFIDENCE
+        # batches double (32, 64, ...) while the bound is far; the last one is cut to end at
+        # the bound (at least 32 samples), not a doubled batch past it (1,000 ran 2,016 before)
+        assert bound <= r.num_iterations < bound + 32
+
+
 def test_no_consensus_is_an_error() -> None:
     rng = np.random.default_rng(0)
     with pytest.raises(NoConsensusError, match=r"need 500"):

@@ -232,6 +232,56 @@ def _edges3_agree(data, i, j, k, r2):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def centred_gram(data, off, dim):  # pragma: no cover - compiled
+    """``C^T C`` of the centred columns ``off .. off + dim`` of ``data`` (two passes: the mean,
+    then the products), read in place: no copy of a strided column block."""
+    n = data.shape[0]
+    if dim == 3:  # the common case in scalars (the generic loops below are 10x slower)
+        m0 = m1 = m2 = 0.0
+        for i in range(n):
+            m0 += data[i, off]
+            m1 += data[i, off + 1]
+            m2 += data[i, off + 2]
+        m0 /= n
+        m1 /= n
+        m2 /= n
+        g00 = g01 = g02 = g11 = g12 = g22 = 0.0
+        for i in range(n):
+            d0 = data[i, off] - m0
+            d1 = data[i, off + 1] - m1
+            d2 = data[i, off + 2] - m2
+            g00 += d0 * d0
+            g01 += d0 * d1
+            g02 += d0 * d2
+            g11 += d1 * d1
+            g12 += d1 * d2
+            g22 += d2 * d2
+        out = np.empty((3, 3))
+        out[0, 0], out[0, 1], out[0, 2] = g00, g01, g02
+        out[1, 0], out[1, 1], out[1, 2] = g01, g11, g12
+        out[2, 0], out[2, 1], out[2, 2] = g02, g12, g22
+        return out
+    mean = np.zeros(dim)
+    for i in range(n):
+        for k in range(dim):
+            mean[k] += data[i, off + k]
+    for k in range(dim):
+        mean[k] /= n
+    out = np.zeros((dim, dim))
+    d = np.empty(dim)
+    for i in range(n):
+        for k in range(dim):
+            d[k] = data[i, off + k] - mean[k]
+        for a in range(dim):
+            for b in range(a, dim):
+                out[a, b] += d[a] * d[b]
+    for a in range(dim):
+        for b in range(a):
+            out[a, b] = out[b, a]
+    return out
+
+
+@njit(cache=True)
 def kabsch(src, tgt, w, out):  # pragma: no cover - compiled
     """Weighted least-squares rotation and translation with ``tgt ~ R src + t``.
 

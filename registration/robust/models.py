@@ -147,12 +147,26 @@ class _KernelModel:
         return np.sqrt(out)
 
 
-def _spread(data: FloatArray) -> tuple[FloatArray, float]:
-    """Singular values of the centred data, and the largest as a scale."""
+def _spread(data: FloatArray, off: int = 0, dim: int | None = None) -> tuple[FloatArray, float]:
+    """Singular values of the centred columns ``off .. off + dim`` of ``data`` (all by default),
+    largest first, and the largest as a scale.
+
+    From the eigenvalues of the centred Gram matrix (one pass, no copy) when they resolve every
+    singular value: its rounding errors are about 1e-16 of the largest eigenvalue, so a singular
+    value of at least 1e-4 of the largest is known to 1e-8 of itself. Otherwise (nearly
+    collinear or coplanar data, where degeneracy tests look) from the SVD of the centred data.
+    """
+    dim = data.shape[1] - off if dim is None else dim
     if data.shape[0] > 200_000:  # the spread of a large cloud is well estimated on a subset
         data = data[:: data.shape[0] // 100_000]
-    centred = data - data.mean(axis=0)
-    sv = np.linalg.svd(centred, compute_uv=False)
+    if data.shape[0] == 0 or dim == 0:
+        return np.zeros(0), 0.0
+    ev = np.linalg.eigvalsh(K.centred_gram(data, off, dim))[::-1]
+    if ev[0] > 0.0 and ev[-1] >= 1e-8 * ev[0]:
+        sv = np.sqrt(ev)
+    else:
+        block = data[:, off : off + dim]
+        sv = np.linalg.svd(block - block.mean(axis=0), compute_uv=False)
     return sv, float(sv[0]) if sv.size else 0.0
 
 
@@ -341,7 +355,7 @@ class RigidTransform(_KernelModel):
 
     def _check_data(self, data: FloatArray) -> None:
         for name, off in (("source", 0), ("target", 3)):
-            sv, top = _spread(data[:, off : off + 3])
+            sv, top = _spread(data, off, 3)
             if top == 0.0 or sv[1] <= 1e-9 * top:
                 msg = (
                     f"all {data.shape[0]} {name} points are collinear (second singular value "
@@ -355,9 +369,7 @@ class RigidTransform(_KernelModel):
             return None
         w = _normalise_weights(weights, n)
         out = np.empty(12)
-        src = np.ascontiguousarray(data[:, :3])
-        tgt = np.ascontiguousarray(data[:, 3:])
-        if not K.kabsch(src, tgt, w, out):
+        if not K.kabsch(data[:, :3], data[:, 3:], w, out):  # strided views: no copies
             return None
         return out
 

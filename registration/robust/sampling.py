@@ -46,7 +46,10 @@ def floyd_samples(rng: np.random.Generator, upper: IntArray | int, count: int, s
 
     Floyd's algorithm, vectorised over rows: exact sampling without replacement.
     """
-    up = np.ascontiguousarray(np.broadcast_to(np.asarray(upper, dtype=np.int64), (count,)))
+    if np.ndim(upper) == 0:  # the common case; broadcast_to costs more than the draw itself
+        up = np.full(count, upper, dtype=np.int64)
+    else:
+        up = np.ascontiguousarray(np.broadcast_to(np.asarray(upper, dtype=np.int64), (count,)))
     out = np.empty((count, size), dtype=np.int64)
     K.floyd_from_uniform(rng.random((count, size)), up, out)
     return out
