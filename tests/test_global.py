@@ -161,10 +161,33 @@ def test_graph_candidates_rank_inliers_first_whatever_the_feature_quality() -> N
         graph_candidates(src, tgt, quality, 0.08, 600, np.random.default_rng(0), by_quality_share=1.5)
     with pytest.raises(InvalidInputError, match="qualities"):
         graph_candidates(src, tgt, quality[:10], 0.08, 600, np.random.default_rng(0))
+    with pytest.raises(InvalidInputError, match="finite qualities, got 1 NaN"):
+        graph_candidates(src, tgt, np.where(np.arange(n) == 7, np.nan, quality), 0.08, 600, np.random.default_rng(0))
     corr = Correspondences(np.arange(n), np.arange(n), np.zeros(n), quality)
     for seed in range(8):  # (seed 2 once met SPRT's deadlock: see test_engine)
         r = estimate_global_transform(src, tgt, corr, 0.04, seed=seed, sampler="compatibility", graph_size=600)
         assert_pose_close(r.transformation, s.model, rot_deg=0.5, trans=0.03)
+
+
+def test_best_rows_are_the_head_of_a_stable_lexicographic_sort() -> None:
+    """graph_candidates picks its nodes by partition, not by sorting: the same rows as the first
+    k of ``np.lexsort`` (larger keys first, ties in row order), on keys full of ties."""
+    from registration.global_registration import _best
+
+    rng = np.random.default_rng(5)
+    for trial in range(400):
+        m = int(rng.integers(1, 300))
+        k = int(rng.integers(0, m + 2))
+        counts = rng.integers(0, int(rng.integers(1, 12)), m)
+        quality = rng.integers(0, 4, m).astype(float) if trial % 2 else rng.random(m)
+        quality[rng.random(m) < 0.2] = -0.0 if trial % 3 else 0.0  # signed zeros tie
+        rows = np.sort(rng.choice(1000, m, replace=False))
+        want = rows[np.lexsort((-quality, -counts))[:k]]
+        got = _best(rows, (counts, quality), k)
+        np.testing.assert_array_equal(np.sort(got), np.sort(want))
+        assert got.size == min(k, m)
+        want1 = rows[np.argsort(-quality, kind="stable")[:k]]
+        np.testing.assert_array_equal(np.sort(_best(rows, (quality,), k)), np.sort(want1))
 
 
 def test_global_estimate_errors() -> None:
