@@ -202,6 +202,24 @@ def test_spread_from_the_gram_matrix_equals_the_svd_and_falls_back_near_degenera
         RigidTransform().prepare(cases[3])
 
 
+def test_rigid_column_kernels_give_the_row_kernels_numbers() -> None:
+    """The by-column rigid evaluation the estimator uses below the parallel size must give
+    exactly the row kernels' count, MSAC sum and residuals (the same chunks, the same order)."""
+    rng = np.random.default_rng(8)
+    for n in (1, 5, 63, 64, 65, 1000, 8191):
+        data = rng.normal(size=(n, 6)) * rng.uniform(0.01, 100.0)
+        p = rng.normal(size=12)
+        cols = np.ascontiguousarray(data.T)
+        for thr_sq in (0.0, 1e-4, 1.0, np.inf):
+            got = K.rigid_truncated_eval_cols(p, cols, thr_sq, np.empty(n))
+            assert got == K.truncated_eval_serial(K.RIGID, p, data, thr_sq)
+            assert got == K.truncated_eval(K.RIGID, p, data, thr_sq)
+        want, out = np.empty(n), np.empty(n)
+        K.residuals_sq_all_serial(K.RIGID, p, data, want)
+        K.rigid_residuals_sq_cols(p, cols, out)
+        np.testing.assert_array_equal(out, want)
+
+
 class _FixedBoundSampler:
     """Uniform draws whose own stopping bound, asked every batch, is always ``bound``."""
 

@@ -95,8 +95,18 @@ class _Problem:
             pts = data[:, 3:6] if data.shape[1] == 6 else data
             extent = float(np.linalg.norm(pts.max(axis=0) - pts.min(axis=0))) or 1.0
             self.nu = max(extent, 2.0 * threshold) ** self.dof
+        # rigid data by column for the serial evaluations (LO evaluates a dozen models per
+        # run): the same numbers as the row kernels at half their time
+        self.cols: FloatArray | None = None
+        if model.kind == K.RIGID and not self.parallel:
+            self.cols = np.ascontiguousarray(data.T)
+            self.buf = np.empty(data.shape[0])
 
     def r2(self, params: FloatArray) -> FloatArray:
+        if self.cols is not None:
+            out = np.empty(self.data.shape[0])
+            K.rigid_residuals_sq_cols(np.ascontiguousarray(params, dtype=np.float64), self.cols, out)
+            return out
         if self.model.kind is not None:
             out = np.empty(self.data.shape[0])
             fn = K.residuals_sq_all if self.parallel else K.residuals_sq_all_serial
@@ -126,8 +136,12 @@ class _Problem:
     def evaluate(self, params: FloatArray) -> Evaluation:
         sid = self.scorer.kernel_id
         if self.model.kind is not None and sid in (K.SCORE_RANSAC, K.SCORE_MSAC):
-            fn = K.truncated_eval if self.parallel else K.truncated_eval_serial
-            cnt, msac = fn(self.model.kind, np.ascontiguousarray(params, dtype=np.float64), self.data, self.thr_sq)
+            p = np.ascontiguousarray(params, dtype=np.float64)
+            if self.cols is not None:
+                cnt, msac = K.rigid_truncated_eval_cols(p, self.cols, self.thr_sq, self.buf)
+            else:
+                fn = K.truncated_eval if self.parallel else K.truncated_eval_serial
+                cnt, msac = fn(self.model.kind, p, self.data, self.thr_sq)
             return (-float(cnt) if sid == K.SCORE_RANSAC else float(msac)), int(cnt), 0.0
         return self.cost_of(self.r2(params))
 
