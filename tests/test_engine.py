@@ -299,14 +299,22 @@ def test_same_seed_same_result_whatever_the_threads(verifier: str | None) -> Non
     assert other[2] != runs[0][2]  # another seed draws other samples
 
 
+@pytest.mark.parametrize("rigid", [False, True])
 @pytest.mark.parametrize("verifier", [None, "sprt"])
-def test_parallel_and_serial_kernels_agree(verifier: str | None, monkeypatch: pytest.MonkeyPatch) -> None:
-    """The engine picks serial or parallel kernels by the amount of work; the numbers match."""
-    s = synthetic.plane_points(20_000, 0.8, 0.01, seed=34)
+def test_parallel_and_serial_kernels_agree(verifier: str | None, rigid: bool, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The engine picks serial or parallel kernels by the amount of work; the numbers match
+    (for rigid models the serial evaluations also read the data by column)."""
+    if rigid:
+        s = synthetic.correspondences(20_000, 0.8, 0.01, seed=34)
+        model, thr = RigidTransform(edge_ratio=0.9), 0.04
+    else:
+        s = synthetic.plane_points(20_000, 0.8, 0.01, seed=34)
+        model, thr = Plane(), 0.03
     runs = []
     for min_work in (0, 1 << 62):  # everything parallel, then everything serial
         monkeypatch.setattr(K, "PARALLEL_MIN_WORK", min_work)
-        runs.append(_signature(ransac(s.data, Plane(), 0.03, verifier=verifier, seed=5)))
+        monkeypatch.setattr(K, "PARALLEL_MIN_BATCH_WORK", min_work)
+        runs.append(_signature(ransac(s.data, model, thr, verifier=verifier, seed=5)))
     assert runs[0] == runs[1]
 
 

@@ -324,12 +324,12 @@ def run_prepared(
             evaluated = np.empty(b, dtype=np.int64)
             rejected = np.empty(b, dtype=np.bool_)
             aux = np.empty(b)
-            # parallel only for a batch expected to read millions of residuals (the last batch's
+            # parallel only for a batch expected to read 131,072 residuals or more (the last batch's
             # reads per drawn sample predict this one's; the choice never changes the numbers)
             K.score_batch(model.kind, params, status, data_eval, problem.thr_sq, scorer_obj.kernel_id, s,
                           problem.sigma_sq, float(problem.dof), problem.nu, vkind, log_a, log_in, log_out,
                           tdd_idx, cost, inl, evaluated, rejected, aux,
-                          parallel=b * per_sample >= K.PARALLEL_MIN_WORK)
+                          parallel=b * per_sample >= K.PARALLEL_MIN_BATCH_WORK)
         else:
             cost, inl, evaluated, rejected, aux = _score_numpy(problem, data_eval, params, status, vkind, sprt, tdd_idx)
 
