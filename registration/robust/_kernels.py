@@ -239,7 +239,7 @@ def centred_gram(data, off, dim):  # pragma: no cover - compiled
     """``C^T C`` of the centred columns ``off .. off + dim`` of ``data`` (two passes: the mean,
     then the products), read in place: no copy of a strided column block."""
     n = data.shape[0]
-    if dim == 3:  # the common case in scalars (the generic loops below are 10x slower)
+    if dim == 3:  # the common case in scalars (the generic loops below are 5x slower)
         m0 = m1 = m2 = 0.0
         for i in range(n):
             m0 += data[i, off]
@@ -292,7 +292,7 @@ def kabsch(src, tgt, w, out):  # pragma: no cover - compiled
     then t into ``out`` (12,). Returns False when the weights sum to zero.
     """
     m = src.shape[0]
-    # the sums in scalars, in the order of the loops they replace (the same numbers, 3x faster)
+    # the sums in scalars, in the order of the loops they replace (the same numbers, 1.5x faster)
     ws = s0 = s1 = s2 = q0 = q1 = q2 = 0.0
     for i in range(m):
         wi = w[i]
