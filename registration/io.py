@@ -127,7 +127,8 @@ def _read_kitti_bin(path: Path) -> NDArray[np.float64]:
         msg = f"{path}: {size} bytes is not a whole number of KITTI points (16 bytes each: x, y, z, r)"
         raise InvalidInputError(msg)
     raw = np.fromfile(path, dtype="<f4").reshape(-1, 4)
-    return raw[:, :3].astype(np.float64)
+    with np.errstate(invalid="ignore"):  # a signalling NaN in the file warns on the cast; it stays NaN
+        return raw[:, :3].astype(np.float64)
 
 
 # ---------------------------------------------------------------------------------------------

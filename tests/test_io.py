@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import struct
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -88,6 +89,14 @@ def test_kitti_bin(tmp_path: Path) -> None:
     (tmp_path / "cut.bin").write_bytes(raw.tobytes()[:-3])
     with pytest.raises(InvalidInputError, match=r"797 bytes is not a whole number of KITTI points"):
         read_points(tmp_path / "cut.bin")
+    # a signalling NaN (the fuzzer wrote one) is read as NaN, without numpy's cast warning
+    words = raw.view("<u4").copy()
+    words[3, 0] = 0x7FA00000
+    words.tofile(tmp_path / "snan.bin")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        got = read_points(tmp_path / "snan.bin")
+    assert np.isnan(got[3, 0]) and np.isfinite(np.delete(got, 3, axis=0)).all()
 
 
 # ---------------------------------------------------------------------------------------------
