@@ -101,6 +101,11 @@ class RefineConfig(Settings):
     # voxel_size (normals reused from the feature stage)
     distance: float = Field(2.0, gt=0)  # correspondence distance, in voxel sizes of the clouds ICP runs on
     max_iterations: int = Field(30, ge=1)
+    # ICP stops when an iteration changes its fitness by less than this and its inlier RMSE by
+    # less than this many correspondence distances (Open3D's test is on absolute changes, so a
+    # fixed 1e-6 m asked KITTI for 30 iterations and the bunny for few): 1e-4 cut the KITTI
+    # refine stage by a third for pose changes of about 1 mm and 0.002 deg
+    convergence: float = Field(1e-4, gt=0, lt=1)
 
 
 class ValidationConfig(Settings):
@@ -585,7 +590,7 @@ def _refine(level: _Scale, fine: _Scale, t_init: FloatArray, rcfg: RefineConfig,
             src_pc = _cloud(lv.points("source"), lv.normals("source") if rcfg.method == "gicp" else None)
             tgt_pc = _cloud(lv.points("target"), lv.normals("target") if rcfg.method != "kiss" else None)
             t, its = _icp_step(src_pc, tgt_pc, t, rcfg.distance * lv.voxel, rcfg.distance * lv.voxel / 2.0, rcfg.method,
-                               rcfg.max_iterations, True, on_iteration)
+                               rcfg.max_iterations, True, on_iteration, convergence=rcfg.convergence)
             iterations.append(its)
     fit, rmse, ncorr, info = evaluate_alignment(fine.points("source"), fine.points("target"), t, dist,
                                                 target_tree=fine.target_tree())

@@ -99,13 +99,16 @@ def _check_pose(init: Any) -> FloatArray:
 
 def _icp_step(s_pc: Any, t_pc: Any, t: FloatArray, dist: float, voxel: float, method: str,
               max_iterations: int, robust_kernel: bool,
-              on_iteration: Callable[[int, FloatArray, float, float], None] | None = None) -> tuple[FloatArray, int]:
+              on_iteration: Callable[[int, FloatArray, float, float], None] | None = None, *,
+              convergence: float = 1e-4) -> tuple[FloatArray, int]:
     import open3d as o3d
 
     reg = o3d.pipelines.registration
     if method == "kiss":
         return _kiss_align(np.asarray(s_pc.points), np.asarray(t_pc.points), t, voxel, dist), -1
-    criteria = reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=max_iterations)
+    # Open3D stops when fitness and RMSE change by less than these, in absolute terms
+    d_fit, d_rmse = convergence, convergence * dist
+    criteria = reg.ICPConvergenceCriteria(relative_fitness=d_fit, relative_rmse=d_rmse, max_iteration=max_iterations)
     loss = reg.TukeyLoss(k=dist) if robust_kernel else reg.L2Loss()
     # point-to-plane uses the target's normals only; GICP the covariances of both
     for pc in ((s_pc, t_pc) if method == "gicp" else (t_pc,)):
@@ -133,7 +136,7 @@ def _icp_step(s_pc: Any, t_pc: Any, t: FloatArray, dist: float, voxel: float, me
         res = run(t, one)
         t = np.asarray(res.transformation, dtype=np.float64)
         on_iteration(i, t, float(res.fitness), float(res.inlier_rmse))
-        if prev is not None and abs(prev[0] - res.fitness) < 1e-6 and abs(prev[1] - res.inlier_rmse) < 1e-6:
+        if prev is not None and abs(prev[0] - res.fitness) < d_fit and abs(prev[1] - res.inlier_rmse) < d_rmse:
             break
         prev = (float(res.fitness), float(res.inlier_rmse))
     return t, i + 1
@@ -149,6 +152,7 @@ def icp(
     method: IcpMethod = "point_to_plane",
     max_iterations: int = 30,
     robust_kernel: bool = True,
+    convergence: float = 1e-4,
     source_normals: Any = None,
     target_normals: Any = None,
     on_iteration: Callable[[int, FloatArray, float, float], None] | None = None,
@@ -163,7 +167,9 @@ def icp(
     computed twice). The final measures are taken at the last level. ``on_iteration``, if
     given, is called after every iteration with (iteration, T_target_source, fitness,
     inlier_rmse); ICP then runs one open3d iteration at a time (the same steps; the KISS-ICP
-    method reports its final pose only).
+    method reports its final pose only). A level ends after ``max_iterations``, or once an
+    iteration changes the fitness by less than ``convergence`` and the inlier RMSE by less than
+    ``convergence`` times the level's correspondence distance.
     """
     src = validate_points(source_points, (3,), "source_points")
     tgt = validate_points(target_points, (3,), "target_points")
@@ -173,6 +179,9 @@ def icp(
         raise InvalidInputError(msg)
     if not math.isfinite(max_correspondence_distance) or max_correspondence_distance <= 0:
         msg = f"max_correspondence_distance must be positive, got {max_correspondence_distance}"
+        raise InvalidInputError(msg)
+    if not 0.0 < convergence < 1.0:
+        msg = f"convergence must be in (0, 1), got {convergence}"
         raise InvalidInputError(msg)
     finest = voxel_sizes[-1] or 1.0
     iterations: list[int] = []
@@ -189,7 +198,8 @@ def icp(
         if len(s_pc.points) < 3 or len(t_pc.points) < 3:
             msg = f"ICP at voxel {v}: only {len(s_pc.points)} source / {len(t_pc.points)} target points left"
             raise InvalidInputError(msg)
-        t, its = _icp_step(s_pc, t_pc, t, dist, v or dist / 2.0, method, max_iterations, robust_kernel, on_iteration)
+        t, its = _icp_step(s_pc, t_pc, t, dist, v or dist / 2.0, method, max_iterations, robust_kernel, on_iteration,
+                           convergence=convergence)
         iterations.append(its)
         if len(voxel_sizes) > 1:
             fit, rmse, _, _ = evaluate_alignment(s_pc, t_pc, t, dist)

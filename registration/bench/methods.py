@@ -9,7 +9,7 @@ the target as (N, 3) float64 arrays, timed from there (features included):
   with the radii and neighbour counts of scanreg's ``FeatureConfig``,
   ``registration_ransac_based_on_feature_matching`` (mutual filter, edge-length and distance
   checkers, scanreg's ``GlobalConfig`` threshold, iterations and confidence), then
-  point-to-plane ICP at the voxel size (scanreg's ``RefineConfig`` distance and iterations,
+  point-to-plane ICP at the voxel size (scanreg's ``RefineConfig`` distance, iterations and stopping rule,
   Tukey kernel) in Open3D calls;
 * ``open3d-fgr``: the same FPFH, ``registration_fgr_based_on_feature_matching`` (Open3D's
   tutorial setting: maximum correspondence distance half a voxel), then the same ICP;
@@ -324,7 +324,7 @@ def _open3d_icp(
     voxel: float,
     timings: dict[str, float],
 ) -> tuple[FloatArray, float]:
-    """Point-to-plane ICP at ``voxel`` in Open3D calls (scanreg's distance and iterations)."""
+    """Point-to-plane ICP at ``voxel`` in Open3D calls (scanreg's distance, iterations and stopping rule)."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
@@ -341,8 +341,10 @@ def _open3d_icp(
         dist,
         np.array(init, dtype=np.float64),
         reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=dist)),
-        reg.ICPConvergenceCriteria(
-            relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=cfg.refine.max_iterations
+        reg.ICPConvergenceCriteria(  # scanreg's stopping rule too
+            relative_fitness=cfg.refine.convergence,
+            relative_rmse=cfg.refine.convergence * dist,
+            max_iteration=cfg.refine.max_iterations,
         ),
     )
     timings["refine"] = time.perf_counter() - t0
@@ -463,6 +465,7 @@ def run_kiss_icp(case: PairCase, ctx: CaseContext) -> Estimate:
         max_correspondence_distance=cfg.refine.distance * voxel,
         method=method,
         max_iterations=cfg.refine.max_iterations,
+        convergence=cfg.refine.convergence,
     )
     s = time.perf_counter() - t0
     timings = {k: v for k, v in kiss.timings.items() if k != "total"}
