@@ -102,9 +102,10 @@ class RefineConfig(Settings):
     distance: float = Field(2.0, gt=0)  # correspondence distance, in voxel sizes of the clouds ICP runs on
     max_iterations: int = Field(30, ge=1)
     # ICP stops when an iteration changes its fitness by less than this and its inlier RMSE by
-    # less than this many correspondence distances (Open3D's test is on absolute changes, so a
-    # fixed 1e-6 m asked KITTI for 30 iterations and the bunny for few): 1e-4 cut the KITTI
-    # refine stage by a third for pose changes of about 1 mm and 0.002 deg
+    # less than this many correspondence distances (Open3D's test is on absolute changes: the
+    # fixed 1e-6 m it replaces was far tighter at KITTI's scale than at the bunny's). 1e-4 cut
+    # the refine stage of six KITTI runs from 699 to 466 ms for pose changes of about 1 mm and
+    # 0.002 deg
     convergence: float = Field(1e-4, gt=0, lt=1)
 
 
