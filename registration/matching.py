@@ -97,6 +97,10 @@ class Correspondences:
     def __len__(self) -> int:
         return int(self.source_idx.shape[0])
 
+    def subset(self, rows: Any) -> Correspondences:
+        """The correspondences at ``rows`` (indices or a boolean mask over these rows)."""
+        return Correspondences(self.source_idx[rows], self.target_idx[rows], self.distance[rows], self.quality[rows])
+
     @property
     def correspondence_set(self) -> IntArray:
         """(M, 2) int64 rows ``(source_idx, target_idx)``, as open3d's ``correspondence_set``."""

@@ -604,7 +604,6 @@ def _attempt(level: _Scale, fine: _Scale, cfg: RegistrationConfig, timings: dict
              attempts: list[dict[str, Any]], vis: Visualizer) -> RegistrationResult:
     """Features, matching, global estimation, ICP and validation at one scale."""
     from .features import valid_feature_mask
-    from .global_registration import estimate_global_transform
     from .matching import Correspondences, match_features
 
     diag: dict[str, Any] = {"scale_voxel_size": level.voxel}
@@ -641,7 +640,7 @@ def _attempt(level: _Scale, fine: _Scale, cfg: RegistrationConfig, timings: dict
     gcfg = cfg.global_
     if len(corr) > gcfg.max_correspondences:
         keep = np.sort(np.argsort(-corr.quality, kind="stable")[: gcfg.max_correspondences])
-        corr = Correspondences(corr.source_idx[keep], corr.target_idx[keep], corr.distance[keep], corr.quality[keep])
+        corr = corr.subset(keep)
     _add_time(timings, "matching", t0)
     n_corr = len(corr)
 
@@ -655,15 +654,10 @@ def _attempt(level: _Scale, fine: _Scale, cfg: RegistrationConfig, timings: dict
     result: RegistrationResult | None = None
     for k in range(1 + gcfg.alternatives):
         tried = dict(diag)
-        cand = corr if k == 0 else Correspondences(corr.source_idx[pool], corr.target_idx[pool],
-                                                    corr.distance[pool], corr.quality[pool])
+        cand = corr if k == 0 else corr.subset(pool)
         t0 = time.perf_counter()
         try:
-            glob = estimate_global_transform(src_d, tgt_d, cand, gcfg.threshold * level.voxel,
-                                             sampler=gcfg.sampler, edge_length_ratio=gcfg.edge_length_ratio,
-                                             confidence=gcfg.confidence, max_iterations=gcfg.max_iterations,
-                                             time_budget=gcfg.time_budget, graph_size=gcfg.graph_size,
-                                             uniform_iterations=gcfg.uniform_iterations, seed=cfg.seed)
+            glob = _estimate(src_d, tgt_d, cand, level.voxel, cfg)
         except (NoConsensusError, InvalidInputError) as exc:
             _add_time(timings, "global", t0)
             if result is None:
@@ -754,6 +748,21 @@ def _hypothesis(level: _Scale, fine: _Scale, cfg: RegistrationConfig, timings: d
     return _result(t_ref, fit, rmse, n_corr, final_inliers, ok, info, {}, dict(diag))
 
 
+def _estimate(src_d: FloatArray, tgt_d: FloatArray, corr: Correspondences, voxel: float, cfg: RegistrationConfig, *,
+              sampler: str | None = None, max_iterations: int | None = None) -> RansacResult:
+    """The global estimate from ``corr`` at the scale of ``voxel``, with ``cfg``'s global settings
+    (``sampler`` and ``max_iterations`` in place of its own when given)."""
+    from .global_registration import estimate_global_transform
+
+    gcfg = cfg.global_
+    its = gcfg.max_iterations if max_iterations is None else max_iterations
+    return estimate_global_transform(src_d, tgt_d, corr, gcfg.threshold * voxel,
+                                     sampler=gcfg.sampler if sampler is None else sampler,
+                                     edge_length_ratio=gcfg.edge_length_ratio, confidence=gcfg.confidence,
+                                     max_iterations=its, time_budget=gcfg.time_budget, graph_size=gcfg.graph_size,
+                                     uniform_iterations=min(gcfg.uniform_iterations, its), seed=cfg.seed)
+
+
 def _agreeing(src_d: FloatArray, tgt_d: FloatArray, corr: Correspondences, t: FloatArray,
               dist: float) -> NDArray[np.bool_]:
     """Which correspondences ``t`` maps within ``dist`` of their target point."""
@@ -768,16 +777,13 @@ def _rival(src_d: FloatArray, tgt_d: FloatArray, corr: Correspondences, t_glob: 
     False) (the global estimate again, seeded alike, for at most as many samples as the first took),
     compared with the accepted one by its raw agreement (``ambiguous``: far enough away and
     agreeing enough, before refinement); None when too few are left or none is found."""
-    from .global_registration import estimate_global_transform
-    from .matching import Correspondences as Corr
-
     gcfg, val = cfg.global_, cfg.validation
     assert val.max_rival_ratio is not None
     rest = np.flatnonzero(~explained)
     need = val.max_rival_ratio * glob.num_inliers
     if rest.size < max(need, 3):
         return None
-    others = Corr(corr.source_idx[rest], corr.target_idx[rest], corr.distance[rest], corr.quality[rest])
+    others = corr.subset(rest)
     budget = max(glob.num_iterations, 1000)
     sampler = gcfg.sampler
     if glob.sampler == "UniformSampler" and gcfg.sampler in ("auto", "uniform"):
@@ -788,11 +794,7 @@ def _rival(src_d: FloatArray, tgt_d: FloatArray, corr: Correspondences, t_glob: 
         sampler = "uniform"
         budget = max(math.ceil(glob.num_iterations / val.max_rival_ratio**3), 1000)
     try:
-        found = estimate_global_transform(src_d, tgt_d, others, gcfg.threshold * voxel, sampler=sampler,
-                                          edge_length_ratio=gcfg.edge_length_ratio, confidence=gcfg.confidence,
-                                          max_iterations=budget, time_budget=gcfg.time_budget,
-                                          graph_size=gcfg.graph_size,
-                                          uniform_iterations=min(gcfg.uniform_iterations, budget), seed=cfg.seed)
+        found = _estimate(src_d, tgt_d, others, voxel, cfg, sampler=sampler, max_iterations=budget)
     except (NoConsensusError, InvalidInputError):
         return None
     t_rival = np.asarray(found.transformation)

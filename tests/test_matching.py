@@ -289,3 +289,14 @@ def test_kitti_fpfh_matches_are_far_above_chance(
     if frame == 5:  # 3.55 m apart: matching the same place in the sensor frame would not do
         same_place = np.linalg.norm(source_pts[corr.source_idx] - target_pts[corr.target_idx], axis=1) < 1.0
         assert same_place.mean() < 0.1 * inlier.mean()
+
+
+def test_correspondences_subset_by_indices_or_mask() -> None:
+    c = Correspondences(np.array([4, 5, 6]), np.array([7, 8, 9]), np.array([0.1, 0.2, 0.3]), np.array([0.9, 0.8, 0.7]))
+    for rows in (np.array([2, 0]), np.array([True, False, True])):
+        s = c.subset(rows)
+        np.testing.assert_array_equal(s.source_idx, c.source_idx[rows])
+        np.testing.assert_array_equal(s.target_idx, c.target_idx[rows])
+        np.testing.assert_array_equal(s.distance, c.distance[rows])
+        np.testing.assert_array_equal(s.quality, c.quality[rows])
+        assert not s.quality.flags.writeable  # read-only, as every Correspondences

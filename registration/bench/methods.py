@@ -214,9 +214,7 @@ def _scanreg_correspondences(case: PairCase, cfg: RegistrationConfig, voxel: flo
         corr = match(False)
     if len(corr) > g.max_correspondences:
         keep = np.sort(np.argsort(-corr.quality, kind="stable")[: g.max_correspondences])
-        corr = Correspondences(
-            corr.source_idx[keep], corr.target_idx[keep], corr.distance[keep], corr.quality[keep]
-        )
+        corr = corr.subset(keep)
     return SharedCorrespondences(clouds[0], clouds[1], corr, v)
 
 
