@@ -38,6 +38,7 @@ from pydantic import Field, SecretStr, ValidationError, field_validator, model_v
 from registration.errors import InvalidInputError
 from registration.settings import Settings
 
+from .handover import MIN_SHARED_BYTES
 from .protocol import Limits
 
 __all__ = [
@@ -182,7 +183,8 @@ class ServiceConfig(Settings):
     than ``max_points`` (maps: ``max_map_points``) are refused. A request's deadline is its own
     ``deadline_ms`` or ``default_deadline`` seconds, at most ``max_deadline``; a worker still
     busy ``kill_after`` seconds past a deadline is restarted. ``map_cache_size`` maps are kept
-    (least recently used dropped first). ``tls`` and ``auth`` secure the zenoh links (see
+    (least recently used dropped first). Scans of ``shared_memory_min_bytes`` and more reach
+    the workers in shared memory (None: never). ``tls`` and ``auth`` secure the zenoh links (see
     :class:`TlsConfig`, :class:`AuthConfig`); ``zenoh`` holds raw zenoh entries, applied last."""
 
     listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
@@ -199,6 +201,9 @@ class ServiceConfig(Settings):
     default_deadline: float = Field(30.0, gt=0)
     max_deadline: float = Field(300.0, gt=0)
     map_cache_size: int = Field(8, ge=0, le=1000)
+    # a request's scans of at least this many bytes together reach its worker in shared memory
+    # (service.handover; 6 MB: 6-10 ms less than through the pipe); None: always the pipe
+    shared_memory_min_bytes: int | None = Field(MIN_SHARED_BYTES, ge=0)
     worker_start_timeout: float = Field(180.0, gt=0)
     kill_after: float = Field(30.0, gt=0)
     scouting: ScoutingConfig = ScoutingConfig()

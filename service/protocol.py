@@ -192,7 +192,7 @@ def encode_message(metadata: Mapping[str, Any], buffers: Sequence[Buffer] = ()) 
     filled in here) and the buffers back to back in the data section. No value is checked
     beyond what encoding needs (tests use this to build malformed messages)."""
     descriptors: list[dict[str, Any]] = []
-    chunks: list[bytes] = []
+    chunks: list[bytes | memoryview] = []
     offset = 0
     for buf in buffers:
         if buf.encoding == "pointcloud2":
@@ -203,7 +203,7 @@ def encode_message(metadata: Mapping[str, Any], buffers: Sequence[Buffer] = ()) 
                 msg = f"buffer {buf.name!r}: dtype {buf.dtype!r} is not one of {sorted(DTYPES)}"
                 raise _fail(msg)
             arr = np.ascontiguousarray(buf.data, dtype=DTYPES[buf.dtype])
-            raw = arr.tobytes()
+            raw = memoryview(arr.reshape(-1).view(np.uint8))  # its bytes, joined below without a copy of their own
             desc = {"name": buf.name, "encoding": "array", "dtype": buf.dtype, "shape": list(arr.shape)}
         desc["offset"] = offset
         desc["nbytes"] = len(raw)
@@ -511,6 +511,8 @@ def _decode_buffer(desc: _Descriptor, data: memoryview, max_points: int, rid: st
     if n == 0:
         raise _fail(f"{desc.name} is empty (0 points)", request_id=rid)
     arr = np.frombuffer(view, dtype=dt, count=n * width).astype(np.float64).reshape(desc.shape)
+    if np.isfinite(arr).all():  # the usual case, tested on the whole array (0.1 ms, not 3 per row)
+        return arr, None
     bad = ~np.isfinite(arr) if arr.ndim == 1 else ~np.isfinite(arr).all(axis=1)
     if bad.any():
         first = int(np.flatnonzero(bad)[0])

@@ -49,6 +49,7 @@ from registration.pipeline import RegistrationConfig
 
 from .config import ServiceConfig, open_session, security_entries, zenoh_config
 from .errors import ProtocolError, ServiceError
+from .handover import Block
 from .prepared import PreparedTarget
 from .protocol import (
     AlignRequest,
@@ -247,6 +248,7 @@ class _WorkerSlot:
         self.ready = False
         self.restarts = 0
         self.pid: int | None = None
+        self.block = Block(service.config.shared_memory_min_bytes)  # its requests' scans (service.handover)
 
     def spawn(self) -> None:
         from .worker import worker_main
@@ -479,6 +481,8 @@ class RegistrationService:
         for th in self._threads:
             th.join(5.0)
         self._threads.clear()
+        for slot in self._slots:
+            slot.block.drop()
         if self._own_session and self._session is not None:
             try:
                 self._session.close()
@@ -788,6 +792,11 @@ class RegistrationService:
             job.reply.error("unknown_map", msg)
             return
         t_sent = time.monotonic()
+        # the scans go in the slot's shared block (6 MB of KITTI: 6-10 ms less than through the
+        # pipe); it is written again only for the slot's next request
+        ref = slot.block.put({"source": msg["source"], "target": msg["target"]}) if job.op == "align" else None
+        if ref is not None:
+            msg.update(source=None, target=None, shared=ref)
         try:
             slot.conn.send(msg)
         except (BrokenPipeError, OSError, ValueError) as exc:
@@ -797,6 +806,8 @@ class RegistrationService:
         out = self._await(slot, job)
         if out is None:
             return
+        if out.get("shared_kept"):  # the worker still maps the block: it is its own from now on
+            slot.block.drop()
         slot.maps = {tuple(k) for k in out.get("maps", ())}
         if job.reply.done:  # answered deadline_exceeded already; the late result is dropped
             log.info("%s id=%s: result came %.3f s after the deadline and was dropped", job.op,

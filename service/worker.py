@@ -9,7 +9,9 @@ to forget; each answer reports the maps the worker holds, so the service's pictu
 worker's cache is exact. Messages are plain dicts (``op`` names the request):
 
 - ``{"op": "align", "source", "target" | None, "map": (id, version) | None, "install",
-  "forget", "config", "init", "time_budget"}`` -> ``{"ok": True, "result": {...}}``
+  "forget", "config", "init", "time_budget"}`` -> ``{"ok": True, "result": {...}}``; with
+  ``"shared"`` (a :mod:`service.handover` block), ``source`` and ``target`` are None in the
+  message and read from the block
 - ``{"op": "prepare_map", "map": (id, version), "points", "config"}`` -> ``{"ok": True,
   "prepared": PreparedTarget, "voxel_size", "num_points"}``
 - ``{"op": "stop"}`` ends the worker.
@@ -33,6 +35,8 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+
+from .handover import attached
 
 __all__ = ["WorkerMap", "WorkerMaps", "check_prepared", "handle", "worker_main"]
 
@@ -210,9 +214,27 @@ def _prepare_map(maps: WorkerMaps, msg: dict[str, Any]) -> dict[str, Any]:
 
 def handle(maps: WorkerMaps, msg: dict[str, Any]) -> dict[str, Any]:
     """Answer one request (see the module docstring); never raises."""
+    t0 = time.perf_counter()
+    ref = msg.get("shared")
+    if ref is None:
+        out = _dispatch(maps, msg)
+    else:  # the scans came in the slot's shared block (service.handover)
+        try:
+            with attached(ref) as lease:
+                out = _dispatch(maps, {**msg, **lease.arrays})
+        except OSError as exc:
+            out = {"ok": False, "code": "internal", "message": f"the request's shared block is gone ({exc})"}
+        else:
+            if lease.kept:
+                out["shared_kept"] = True
+    out["maps"] = maps.keys()
+    out["worker_seconds"] = time.perf_counter() - t0
+    return out
+
+
+def _dispatch(maps: WorkerMaps, msg: dict[str, Any]) -> dict[str, Any]:
     from registration.errors import InvalidInputError
 
-    t0 = time.perf_counter()
     try:
         _install(maps, msg)
         if msg["op"] == "align":
@@ -226,8 +248,6 @@ def handle(maps: WorkerMaps, msg: dict[str, Any]) -> dict[str, Any]:
     except Exception as exc:  # a worker answers every request; the traceback goes to the log
         log.exception("worker: %s request failed", msg.get("op"))
         out = {"ok": False, "code": "internal", "message": f"{type(exc).__name__}: {exc}"}
-    out["maps"] = maps.keys()
-    out["worker_seconds"] = time.perf_counter() - t0
     return out
 
 

@@ -22,6 +22,8 @@ def test_defaults() -> None:
     assert cfg.prefix == "scanreg" and cfg.workers == 1 and cfg.queue_size == 8
     assert not cfg.scouting.multicast and not cfg.scouting.gossip
     assert cfg.odometry.key is None and cfg.limits.max_points == 1_000_000
+    assert cfg.shared_memory_min_bytes == 2**20
+    assert load_service_config(env={"SCANREG_SHARED_MEMORY_MIN_BYTES": "null"}).shared_memory_min_bytes is None
 
 
 def test_file_then_environment_then_options(tmp_path: Path) -> None:
