@@ -31,7 +31,8 @@ def format_validation_error(exc: ValidationError, prefix: str = "") -> str:
 class Settings(BaseModel):
     """A frozen pydantic model whose validation errors are :class:`InvalidInputError`."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+    # (no inf or NaN in any float field: a voxel size or a deadline of inf is a mistake, not a setting)
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False)
 
     def __init__(self, **data: Any) -> None:
         try:

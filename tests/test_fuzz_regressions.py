@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import base64
 import io
+import math
 import re
 import zlib
 from pathlib import Path
@@ -362,6 +363,10 @@ def test_eth_pose_id_and_timestamp_not_finite(tmp_path: Path, row: str, pattern:
       r"global: invalid GlobalConfig: x: unknown option$")),
     (lambda: RegistrationConfig.model_validate_strings({"voxel_size": "a"}),  # handcrafted
      r"invalid RegistrationConfig: voxel_size: input should be a valid number"),
+    (lambda: RegistrationConfig(voxel_size=math.inf),  # review: inf passed gt=0
+     r"^invalid RegistrationConfig: voxel_size: input should be a finite number, got inf$"),
+    (lambda: RegistrationConfig.model_validate_json(b'{"global": {"threshold": NaN}}'),  # review
+     r"^invalid RegistrationConfig: global: invalid GlobalConfig: threshold: input should be a finite number, got nan$"),
 ])
 def test_configuration_from_json_raises_the_projects_error(build: object, pattern: str) -> None:
     """pydantic's model_validate* bypass Settings.__init__: they raised pydantic's ValidationError
