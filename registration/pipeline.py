@@ -43,6 +43,8 @@ __all__ = [
     "TargetLevel",
     "preparation_key",
     "choose_voxel_size",
+    "match_scan_features",
+    "FeatureMatches",
 ]
 
 log = logging.getLogger(__name__)
@@ -603,9 +605,6 @@ def _refine(level: _Scale, fine: _Scale, t_init: FloatArray, rcfg: RefineConfig,
 def _attempt(level: _Scale, fine: _Scale, cfg: RegistrationConfig, timings: dict[str, float],
              attempts: list[dict[str, Any]], vis: Visualizer) -> RegistrationResult:
     """Features, matching, global estimation, ICP and validation at one scale."""
-    from .features import valid_feature_mask
-    from .matching import Correspondences, match_features
-
     diag: dict[str, Any] = {"scale_voxel_size": level.voxel}
     attempts.append(diag)
     diag["points"] = {k: int(level.points(k).shape[0]) for k in ("source", "target")}
@@ -619,29 +618,16 @@ def _attempt(level: _Scale, fine: _Scale, cfg: RegistrationConfig, timings: dict
     _add_time(timings, "features", t0)
 
     t0 = time.perf_counter()
-    mcfg = cfg.matching
-    # Points with no neighbour within the FPFH radius have all-zero features, which match each
-    # other perfectly and mean nothing: they do not take part.
-    v_src = np.flatnonzero(valid_feature_mask(f_src))
-    v_tgt = np.flatnonzero(valid_feature_mask(f_tgt))
-    diag["features"] = {"source": int(v_src.size), "target": int(v_tgt.size)}
-    if v_src.size < 3 or v_tgt.size < 3:
-        _add_time(timings, "matching", t0)
-        return failed(f"features: {v_src.size} source / {v_tgt.size} target points have any neighbours")
-
-    def match(mutual: bool) -> Correspondences:
-        c = match_features(f_src[v_src], f_tgt[v_tgt], mutual=mutual, ratio=mcfg.ratio, top_k=mcfg.top_k)
-        return Correspondences(v_src[c.source_idx], v_tgt[c.target_idx], c.distance, c.quality)
-
-    corr = match(mcfg.mutual)
-    if mcfg.mutual and len(corr) < mcfg.min_correspondences:
-        diag["mutual_matches"] = len(corr)
-        corr = match(False)
     gcfg = cfg.global_
-    if len(corr) > gcfg.max_correspondences:
-        keep = np.sort(np.argsort(-corr.quality, kind="stable")[: gcfg.max_correspondences])
-        corr = corr.subset(keep)
+    matched = match_scan_features(f_src, f_tgt, cfg.matching, gcfg.max_correspondences)
     _add_time(timings, "matching", t0)
+    n_src, n_tgt = matched.valid_features
+    diag["features"] = {"source": n_src, "target": n_tgt}
+    if matched.mutual_matches is not None:
+        diag["mutual_matches"] = matched.mutual_matches
+    if matched.correspondences is None:
+        return failed(f"features: {n_src} source / {n_tgt} target points have any neighbours")
+    corr = matched.correspondences
     n_corr = len(corr)
 
     src_d, tgt_d = level.points("source"), level.points("target")
@@ -679,6 +665,51 @@ def _attempt(level: _Scale, fine: _Scale, cfg: RegistrationConfig, timings: dict
         diag["rejected_poses"] = rejected if result.success else rejected[:-1]
     return _result(result.transformation, result.fitness, result.inlier_rmse, result.num_correspondences,
                    result.num_inliers, result.success, result.information, {}, dict(diag))
+
+
+@dataclass(frozen=True)
+class FeatureMatches:
+    """What :func:`match_scan_features` found: the ``correspondences`` (None when either scan
+    has fewer than 3 valid features), the ``valid_features`` of (source, target), and
+    ``mutual_matches``, the count of mutual matches when they were too few and the one-way
+    ones replaced them (else None)."""
+
+    correspondences: Correspondences | None
+    valid_features: tuple[int, int]
+    mutual_matches: int | None = None
+
+
+def match_scan_features(f_src: FloatArray, f_tgt: FloatArray, matching: MatchingConfig | None = None,
+                        max_correspondences: int | None = None) -> FeatureMatches:
+    """The matching stage of :func:`register`: the correspondences between the source features
+    ``f_src`` (N, 33) and the target's ``f_tgt`` (M, 33), indices into them, as ``matching``
+    says (mutual first when asked, one-way when those are fewer than its
+    ``min_correspondences``), at most ``max_correspondences`` of them (the best by quality,
+    in their order). Points with no neighbour within the FPFH radius have all-zero features,
+    which match each other perfectly and mean nothing: they take no part."""
+    from .features import valid_feature_mask
+    from .matching import Correspondences, match_features
+
+    mcfg = matching if matching is not None else MatchingConfig()
+    v_src = np.flatnonzero(valid_feature_mask(f_src))
+    v_tgt = np.flatnonzero(valid_feature_mask(f_tgt))
+    valid = (int(v_src.size), int(v_tgt.size))
+    if min(valid) < 3:
+        return FeatureMatches(None, valid)
+
+    def match(mutual: bool) -> Correspondences:
+        c = match_features(f_src[v_src], f_tgt[v_tgt], mutual=mutual, ratio=mcfg.ratio, top_k=mcfg.top_k)
+        return Correspondences(v_src[c.source_idx], v_tgt[c.target_idx], c.distance, c.quality)
+
+    corr = match(mcfg.mutual)
+    mutual_matches = None
+    if mcfg.mutual and len(corr) < mcfg.min_correspondences:
+        mutual_matches = len(corr)
+        corr = match(False)
+    if max_correspondences is not None and len(corr) > max_correspondences:
+        keep = np.sort(np.argsort(-corr.quality, kind="stable")[:max_correspondences])
+        corr = corr.subset(keep)
+    return FeatureMatches(corr, valid, mutual_matches)
 
 
 def _hypothesis(level: _Scale, fine: _Scale, cfg: RegistrationConfig, timings: dict[str, float],

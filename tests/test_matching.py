@@ -300,3 +300,37 @@ def test_correspondences_subset_by_indices_or_mask() -> None:
         np.testing.assert_array_equal(s.distance, c.distance[rows])
         np.testing.assert_array_equal(s.quality, c.quality[rows])
         assert not s.quality.flags.writeable  # read-only, as every Correspondences
+
+
+def test_match_scan_features_the_pipelines_matching_stage() -> None:
+    """register()'s matching stage as one public call: all-zero (no-neighbour) features take no
+    part, too few mutual matches fall back to one-way ones, and the cap keeps the best by quality
+    in their order."""
+    from registration.pipeline import MatchingConfig, match_scan_features
+
+    rng = np.random.default_rng(4)
+    src = rng.uniform(0, 50, size=(300, 33))
+    tgt = np.vstack([src[rng.permutation(300)] + rng.normal(0, 0.05, size=(300, 33)), np.zeros((20, 33))])
+    src[:10] = 0.0  # no neighbours: never matched
+    one_way = match_scan_features(src, tgt, MatchingConfig(mutual=False, top_k=2))
+    assert one_way.valid_features == (290, 300) and one_way.mutual_matches is None
+    c = one_way.correspondences
+    assert c is not None and len(c) == 2 * 290
+    assert c.source_idx.min() >= 10 and c.target_idx.max() < 300
+    mutual = match_scan_features(src, tgt, MatchingConfig(mutual=True, top_k=1, min_correspondences=10))
+    assert mutual.mutual_matches is None and mutual.correspondences is not None
+    n_mutual = len(mutual.correspondences)
+    assert 250 <= n_mutual <= 290
+    np.testing.assert_array_equal(mutual.correspondences.source_idx, np.unique(mutual.correspondences.source_idx))
+    fallback = match_scan_features(src, tgt, MatchingConfig(mutual=True, top_k=1, min_correspondences=n_mutual + 1))
+    assert fallback.mutual_matches == n_mutual
+    assert fallback.correspondences is not None and len(fallback.correspondences) == 290
+    capped = match_scan_features(src, tgt, MatchingConfig(top_k=2), max_correspondences=100)
+    assert capped.correspondences is not None and len(capped.correspondences) == 100
+    best = np.sort(c.quality)[::-1][:100]
+    np.testing.assert_array_equal(np.sort(capped.correspondences.quality)[::-1], best)
+    assert np.all(np.diff(capped.correspondences.source_idx) >= 0)  # in their order
+    two = np.zeros((5, 33))
+    two[:2, 0] = 1.0
+    few = match_scan_features(two, tgt)
+    assert few.correspondences is None and few.valid_features == (2, 300)

@@ -46,6 +46,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from ..errors import InvalidInputError
 from ..pipeline import RegistrationConfig
 from . import engine
 from .results import Estimate
@@ -191,11 +192,11 @@ def _scanreg_correspondences(case: PairCase, cfg: RegistrationConfig, voxel: flo
     # The steps of registration.pipeline._attempt at its finest scale, in public calls. (Its first,
     # coarser scale would judge an unrefined estimate on clouds of 2.5 voxels against tolerances
     # of a voxel or so.)
-    from ..features import compute_fpfh, valid_feature_mask
-    from ..matching import Correspondences, match_features
+    from ..features import compute_fpfh
+    from ..pipeline import match_scan_features
     from ..preprocess import drop_nonfinite, estimate_normals, voxel_downsample
 
-    f, m, g = cfg.features, cfg.matching, cfg.global_
+    f = cfg.features
     v = voxel * min(cfg.scales)
     clouds, feats = [], []
     for pts in (case.source, case.target):
@@ -203,19 +204,11 @@ def _scanreg_correspondences(case: PairCase, cfg: RegistrationConfig, voxel: flo
         normals = estimate_normals(d, f.normal_radius * v, f.normal_max_nn, orient_towards=d.mean(axis=0))
         clouds.append(d)
         feats.append(compute_fpfh(d, normals, f.fpfh_radius * v, f.fpfh_max_nn))
-    vs, vt = (np.flatnonzero(valid_feature_mask(x)) for x in feats)
-
-    def match(mutual: bool) -> Correspondences:
-        c = match_features(feats[0][vs], feats[1][vt], mutual=mutual, ratio=m.ratio, top_k=m.top_k)
-        return Correspondences(vs[c.source_idx], vt[c.target_idx], c.distance, c.quality)
-
-    corr = match(m.mutual)
-    if m.mutual and len(corr) < m.min_correspondences:
-        corr = match(False)
-    if len(corr) > g.max_correspondences:
-        keep = np.sort(np.argsort(-corr.quality, kind="stable")[: g.max_correspondences])
-        corr = corr.subset(keep)
-    return SharedCorrespondences(clouds[0], clouds[1], corr, v)
+    matched = match_scan_features(feats[0], feats[1], cfg.matching, cfg.global_.max_correspondences)
+    if matched.correspondences is None:
+        msg = f"{matched.valid_features[0]} source / {matched.valid_features[1]} target points have any neighbours"
+        raise InvalidInputError(msg)
+    return SharedCorrespondences(clouds[0], clouds[1], matched.correspondences, v)
 
 
 def _explained(shared: SharedCorrespondences, t: FloatArray, threshold: float) -> int:
