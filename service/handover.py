@@ -61,6 +61,7 @@ class Block:
     def __init__(self, min_bytes: int | None = MIN_SHARED_BYTES) -> None:
         self.min_bytes = min_bytes  # None: never used
         self._shm: shared_memory.SharedMemory | None = None
+        self._warned = False
 
     @property
     def name(self) -> str | None:
@@ -81,13 +82,21 @@ class Block:
         if self._shm is None or self._shm.size < size:
             self.drop()
             want = size + size // 4  # room for a somewhat larger scan next time
-            if not _room(want):
-                log.warning("shared memory has less than %d bytes free: the scans go through the pipe", 2 * want)
-                return None
-            try:
-                self._shm = shared_memory.SharedMemory(create=True, size=want)
-            except OSError as exc:
-                log.warning("no shared block of %d bytes (%s): the scans go through the pipe", want, exc)
+            why = None if _room(want) else f"less than {2 * want} bytes free in {_SHM_DIR}"
+            if why is None:
+                try:
+                    shm = shared_memory.SharedMemory(create=True, size=want)
+                except OSError as exc:
+                    why = f"{type(exc).__name__}: {exc}"
+                else:
+                    # every page backed now, while there is room: a tmpfs page first written
+                    # when the filesystem is full raises SIGBUS, not an error
+                    np.frombuffer(shm.buf, dtype=np.uint8)[:] = 0
+                    self._shm = shm
+            if why is not None:
+                if not self._warned:  # once per slot, not once a request
+                    log.warning("no shared block of %d bytes (%s): scans go through the pipe", want, why)
+                    self._warned = True
                 return None
         for name, arr in given.items():
             off, shape, dtype = layout[name]

@@ -222,7 +222,7 @@ def handle(maps: WorkerMaps, msg: dict[str, Any]) -> dict[str, Any]:
         try:
             with attached(ref) as lease:
                 out = _dispatch(maps, {**msg, **lease.arrays})
-        except OSError as exc:
+        except (OSError, ValueError) as exc:  # (the block's own errors: _dispatch raises none)
             out = {"ok": False, "code": "internal", "message": f"the request's shared block is gone ({exc})"}
         else:
             if lease.kept:

@@ -124,3 +124,17 @@ def test_a_service_hands_the_scans_over_in_shared_memory_and_unlinks_them_at_sto
     assert (remote.num_inliers, remote.num_correspondences) == (local.num_inliers, local.num_correspondences)
     assert not _exists(names[0])
     assert set(os.listdir(SHM)) - before == set()
+
+
+def test_without_room_in_shared_memory_the_scans_use_the_pipe_and_it_is_said_once(
+        monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture) -> None:
+    import service.handover as handover
+
+    monkeypatch.setattr(handover, "_room", lambda nbytes: False)
+    b = Block(min_bytes=0)
+    pts = np.zeros((1000, 3))
+    with caplog.at_level("WARNING", logger="service.handover"):
+        assert b.put({"source": pts}) is None and b.put({"source": pts}) is None
+    assert b.name is None
+    said = [r.getMessage() for r in caplog.records if r.name == "service.handover"]
+    assert len(said) == 1 and "scans go through the pipe" in said[0] and "/dev/shm" in said[0]
