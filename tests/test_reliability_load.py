@@ -35,7 +35,7 @@ from service.errors import ServiceError
 from service.protocol import decode_error, encode_align_request
 
 from .conftest import SHARED_DATA, rotation_error_deg
-from .test_service_support import endpoint, free_port, session
+from .test_service_support import endpoint, free_port, session, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 SOAK = os.environ.get("SCANREG_SOAK") == "1"
@@ -359,6 +359,8 @@ def _load(services: dict[int, Served], pair: Pair, workers: int, clients: int, r
     wall = time.monotonic() - t0
     figures = check_load(answers, pair, clients, requests)
     with served.client() as c:
+        # (a slot counts its request in flight until just after the reply is sent)
+        assert wait_for(lambda: c.health()["in_flight"] == 0, 5.0)
         after = c.health()
     sent = after["requests"].get("align", 0) - before["requests"].get("align", 0)
     answered = (after["replies"]["ok"] + after["replies"]["error"]) - (before["replies"]["ok"] + before["replies"]["error"])

@@ -119,6 +119,9 @@ def test_stop_drains_in_flight_and_refuses_new_requests() -> None:
     with running_service(workers=1, queue_size=2, prefix="draintest") as svc, \
             RegistrationClient(svc.endpoint, "draintest", timeout=30.0) as c:
         c.register(src[:2000], tgt[:2000])  # warm
+        # (the slot counts a request in flight until just after its reply is sent: without this
+        # wait the warm-up's could pass for the next one, and the drain end before it came)
+        assert wait_for(lambda: svc.health()["in_flight"] == 0, 5.0)
         results: dict[str, Any] = {}
 
         def in_flight() -> None:

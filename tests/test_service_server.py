@@ -134,6 +134,8 @@ def test_maps_by_put_and_delete_samples(service: Any, client: RegistrationClient
 
 def test_health(client: RegistrationClient, service: Any) -> None:
     client.register(*synthetic_pair()[:2])
+    # (a slot counts its request in flight until just after the reply is sent)
+    assert wait_for(lambda: client.health()["in_flight"] == 0, 5.0)
     h = client.health()
     assert h["version"] == registration.__version__ and h["protocol"] == 1 and h["kind"] == "health"
     assert h["instance"] == service.instance and h["state"] == "serving"
