@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -367,6 +368,11 @@ def test_eth_errors(tmp_path: Path) -> None:
     (tmp_path / "Hokuyo_9.csv").write_text("a, b, c\n1,2,3\n")
     with pytest.raises(InvalidInputError, match=r"Hokuyo_9.csv: the header has no 'x' column"):
         read_eth_points(tmp_path / "Hokuyo_9.csv")
+    (tmp_path / "Hokuyo_7.csv").write_text("x, y, z\n")  # numpy warned before the error (make test showed it)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(InvalidInputError, match=r"Hokuyo_7.csv: the file holds no points"):
+            read_eth_points(tmp_path / "Hokuyo_7.csv")
     (tmp_path / "Hokuyo_8.csv").write_text("x, y, z\n1,2,oops\n")
     with pytest.raises(InvalidInputError, match=r"Hokuyo_8.csv: not a CSV table of numbers"):
         read_eth_points(tmp_path / "Hokuyo_8.csv")

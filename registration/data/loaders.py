@@ -30,6 +30,7 @@ import dataclasses
 import logging
 import math
 import re
+import warnings
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -689,7 +690,9 @@ def read_eth_points(path: str | Path) -> NDArray[np.float64]:
             raise InvalidInputError(msg)
         cols.append(header.index(c))
     try:
-        arr = np.loadtxt(p, delimiter=",", skiprows=1, usecols=cols, dtype=np.float64, ndmin=2)
+        with warnings.catch_warnings():  # a header alone: said below, as an error, not as numpy's warning
+            warnings.filterwarnings("ignore", "loadtxt: input contained no data", UserWarning)
+            arr = np.loadtxt(p, delimiter=",", skiprows=1, usecols=cols, dtype=np.float64, ndmin=2)
     except ValueError as exc:
         msg = f"{p}: not a CSV table of numbers under its header ({exc})"
         raise InvalidInputError(msg) from None
