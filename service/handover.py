@@ -11,7 +11,9 @@ block again only for the slot's next request, after the worker has answered or d
 Should anything in the worker still hold a view of the block when the request is done (its
 mapping must not be closed then), the worker says so (``kept``) and the service gives the block
 up to it: unlinked, so that it lives on only in that mapping, and a new block is made for the
-next request. Scans smaller than :data:`MIN_SHARED_BYTES`, or a block that cannot be had
+next request. Should the worker find the block gone (a cleaner of /dev/shm, systemd's
+RemoveIPC), it says so (``gone``) and the service makes a new one, and sends that request's
+scans through the pipe. Scans smaller than :data:`MIN_SHARED_BYTES`, or a block that cannot be had
 (no shared memory, or too little of it free), go through the pipe as before.
 
 The worker uses the service's resource tracker (a spawned process inherits it), which unlinks
@@ -20,13 +22,14 @@ any block the service leaves behind if the service itself dies.
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
 import sys
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from multiprocessing import shared_memory
+from multiprocessing import resource_tracker, shared_memory
 from typing import Any
 
 import numpy as np
@@ -85,14 +88,9 @@ class Block:
             why = None if _room(want) else f"less than {2 * want} bytes free in {_SHM_DIR}"
             if why is None:
                 try:
-                    shm = shared_memory.SharedMemory(create=True, size=want)
-                except OSError as exc:
+                    self._shm = _backed(want)
+                except (OSError, MemoryError) as exc:
                     why = f"{type(exc).__name__}: {exc}"
-                else:
-                    # every page backed now, while there is room: a tmpfs page first written
-                    # when the filesystem is full raises SIGBUS, not an error
-                    np.frombuffer(shm.buf, dtype=np.uint8)[:] = 0
-                    self._shm = shm
             if why is not None:
                 if not self._warned:  # once per slot, not once a request
                     log.warning("no shared block of %d bytes (%s): scans go through the pipe", want, why)
@@ -106,13 +104,38 @@ class Block:
     def drop(self) -> None:
         """Unlink the block (a worker's mapping of it stays valid until closed)."""
         shm, self._shm = self._shm, None
-        if shm is None:
-            return
-        try:
-            shm.close()
-            shm.unlink()
-        except (OSError, BufferError) as exc:  # already gone: nothing is left to free
-            log.debug("shared block %s: %s", shm.name, exc)
+        if shm is not None:
+            _release(shm)
+
+
+def _release(shm: shared_memory.SharedMemory) -> None:
+    try:
+        shm.unlink()
+    except FileNotFoundError:  # removed by someone else: the resource tracker still counts it
+        resource_tracker.unregister(getattr(shm, "_name", shm.name), "shared_memory")
+    except OSError as exc:
+        log.debug("shared block %s: %s", shm.name, exc)
+    try:
+        shm.close()
+    except (OSError, BufferError) as exc:
+        log.debug("shared block %s: %s", shm.name, exc)
+
+
+def _backed(size: int) -> shared_memory.SharedMemory:
+    """A new block of ``size`` bytes whose every page is backed now. A tmpfs page first written
+    when the filesystem is full raises SIGBUS, not an error; posix_fallocate fails cleanly
+    instead (ENOSPC), and so does the service when several slots make blocks at once."""
+    shm = shared_memory.SharedMemory(create=True, size=size)
+    try:
+        fd = getattr(shm, "_fd", -1)  # (POSIX; the module keeps the descriptor open)
+        if hasattr(os, "posix_fallocate") and fd >= 0:
+            os.posix_fallocate(fd, 0, size)
+        else:
+            np.frombuffer(shm.buf, dtype=np.uint8)[:] = 0
+    except BaseException:
+        _release(shm)
+        raise
+    return shm
 
 
 @dataclass
@@ -140,6 +163,8 @@ def attached(ref: Mapping[str, Any]) -> Iterator[Lease]:
     finally:
         lease.arrays.clear()
         if sys.getrefcount(root) > 2:  # (the name ``root`` and getrefcount's argument)
+            gc.collect()  # a view in a reference cycle (a traceback kept with a log record) is garbage
+        if sys.getrefcount(root) > 2:
             lease.kept = True
             _KEPT.append(shm)  # its mapping stays, for the views; the block must never be written again
             log.error("a view of shared block %s outlived its request; the service gives the block up", ref["name"])

@@ -480,9 +480,11 @@ class RegistrationService:
                 slot.token = None
         for th in self._threads:
             th.join(5.0)
+        stuck = any(th.is_alive() for th in self._threads)
         self._threads.clear()
-        for slot in self._slots:
-            slot.block.drop()
+        if not stuck:  # (a manager still writing a block must not have it unmapped: the resource
+            for slot in self._slots:  # tracker unlinks what is left when the process ends)
+                slot.block.drop()
         if self._own_session and self._session is not None:
             try:
                 self._session.close()
@@ -794,16 +796,17 @@ class RegistrationService:
         t_sent = time.monotonic()
         # the scans go in the slot's shared block (6 MB of KITTI: 6-10 ms less than through the
         # pipe); it is written again only for the slot's next request
-        ref = slot.block.put({"source": msg["source"], "target": msg["target"]}) if job.op == "align" else None
+        scans = {"source": msg.get("source"), "target": msg.get("target")}
+        ref = slot.block.put(scans) if job.op == "align" else None
         if ref is not None:
             msg.update(source=None, target=None, shared=ref)
-        try:
-            slot.conn.send(msg)
-        except (BrokenPipeError, OSError, ValueError) as exc:
-            job.reply.error("internal", f"worker {slot.id} is gone ({exc})")
-            self._restart(slot, "its pipe is broken")
-            return
-        out = self._await(slot, job)
+        out = self._exchange(slot, job, msg)
+        if out is not None and out.get("shared_gone"):  # removed under the service: a new block next time
+            log.warning("worker %s: shared block %s is gone; this request's scans go through the pipe",
+                        slot.id, ref["name"] if ref is not None else None)
+            slot.block.drop()
+            msg.update(scans, shared=None)
+            out = self._exchange(slot, job, msg)
         if out is None:
             return
         if out.get("shared_kept"):  # the worker still maps the block: it is its own from now on
@@ -829,6 +832,18 @@ class RegistrationService:
         self.stats.observe_all({k: v for k, v in service.items() if k not in ("queue_wait", "decode")})
         self.stats.observe_all(body.get("timings", {}), "pipeline.")
         job.reply.ok("align_result", body, f"success={body.get('success')} fitness={body.get('fitness', 0.0):.3f}")
+
+    def _exchange(self, slot: _WorkerSlot, job: _Job, msg: dict[str, Any]) -> dict[str, Any] | None:
+        """Send ``msg`` to the slot's worker and wait for its answer (see :meth:`_await`); None
+        when there is none (its pipe broken, or it died or was killed: the reply is sent and the
+        worker restarted)."""
+        try:
+            slot.conn.send(msg)
+        except (BrokenPipeError, OSError, ValueError) as exc:
+            job.reply.error("internal", f"worker {slot.id} is gone ({exc})")
+            self._restart(slot, "its pipe is broken")
+            return None
+        return self._await(slot, job)
 
     def _stored(self, slot: _WorkerSlot, job: _Job, out: dict[str, Any], service: dict[str, float]) -> None:
         req = job.request

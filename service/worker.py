@@ -11,7 +11,8 @@ worker's cache is exact. Messages are plain dicts (``op`` names the request):
 - ``{"op": "align", "source", "target" | None, "map": (id, version) | None, "install",
   "forget", "config", "init", "time_budget"}`` -> ``{"ok": True, "result": {...}}``; with
   ``"shared"`` (a :mod:`service.handover` block), ``source`` and ``target`` are None in the
-  message and read from the block
+  message and read from the block (the answer says ``shared_kept`` when a view of it outlived
+  the request, ``shared_gone`` when it could not be mapped)
 - ``{"op": "prepare_map", "map": (id, version), "points", "config"}`` -> ``{"ok": True,
   "prepared": PreparedTarget, "voxel_size", "num_points"}``
 - ``{"op": "stop"}`` ends the worker.
@@ -223,7 +224,8 @@ def handle(maps: WorkerMaps, msg: dict[str, Any]) -> dict[str, Any]:
             with attached(ref) as lease:
                 out = _dispatch(maps, {**msg, **lease.arrays})
         except (OSError, ValueError) as exc:  # (the block's own errors: _dispatch raises none)
-            out = {"ok": False, "code": "internal", "message": f"the request's shared block is gone ({exc})"}
+            out = {"ok": False, "code": "internal", "message": f"the request's shared block is gone ({exc})",
+                   "shared_gone": True}  # the service makes a new block and sends the scans through the pipe
         else:
             if lease.kept:
                 out["shared_kept"] = True

@@ -17,6 +17,7 @@ from service.client import RegistrationClient
 from service.handover import Block, attached
 from service.worker import WorkerMaps, handle
 
+from .conftest import assert_pose_close
 from .test_service_support import running_service, synthetic_pair
 
 SHM = Path("/dev/shm")
@@ -138,3 +139,45 @@ def test_without_room_in_shared_memory_the_scans_use_the_pipe_and_it_is_said_onc
     assert b.name is None
     said = [r.getMessage() for r in caplog.records if r.name == "service.handover"]
     assert len(said) == 1 and "scans go through the pipe" in said[0] and "/dev/shm" in said[0]
+
+
+def test_a_view_in_a_reference_cycle_is_garbage_not_kept(block: Block) -> None:
+    ref = block.put({"source": np.arange(30.0).reshape(10, 3)})
+    assert ref is not None
+    with attached(ref) as lease:
+        cycle: list[Any] = [lease.arrays["source"][1:]]
+        cycle.append(cycle)
+        del cycle  # unreachable, but freed only by the garbage collector
+    assert not lease.kept
+
+
+def test_a_block_that_cannot_be_backed_is_not_left_behind(monkeypatch: pytest.MonkeyPatch) -> None:
+    import errno
+
+    def full(fd: int, offset: int, size: int) -> None:
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "posix_fallocate", full)
+    before = set(os.listdir(SHM))
+    b = Block(min_bytes=0)
+    assert b.put({"source": np.zeros((1000, 3))}) is None and b.name is None
+    assert set(os.listdir(SHM)) - before == set()
+
+
+@pytest.mark.skipif(not SHM.is_dir(), reason="no /dev/shm on this machine")
+def test_a_block_removed_under_the_service_is_replaced_and_the_request_answered() -> None:
+    src, tgt, t_true = synthetic_pair()
+    with running_service(workers=1, prefix="shmgone", shared_memory_min_bytes=0) as svc, \
+            RegistrationClient(svc.endpoint, "shmgone", timeout=60.0) as client:
+        first = client.register(src, tgt)
+        name = svc._slots[0].block.name
+        assert _exists(name)
+        os.unlink(SHM / name.lstrip("/"))  # a cleaner of /dev/shm, systemd's RemoveIPC
+        second = client.register(src, tgt)  # the worker cannot map it: the scans go through the pipe
+        assert svc._slots[0].block.name is None
+        third = client.register(src, tgt)  # and the next request has a new block
+        assert svc._slots[0].block.name not in (None, name) and _exists(svc._slots[0].block.name)
+    for res in (first, second, third):
+        assert res.success
+        np.testing.assert_allclose(res.transformation, first.transformation, atol=1e-9)
+    assert_pose_close(first.transformation, t_true, 1.0, 0.1)

@@ -30,7 +30,6 @@ import dataclasses
 import logging
 import math
 import re
-import warnings
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -668,12 +667,13 @@ def _stanford_pairs(root: Path, poses: dict[str, NDArray[np.float64]], ref: str,
 # ETH / ASL laser registration datasets (Pomerleau et al. 2012)
 
 
-def _csv_header(path: Path) -> tuple[list[str], str]:
+def _csv_header(path: Path) -> tuple[list[str], str, list[str]]:
+    """The lower-cased column names of a CSV file, its header line, and all its lines."""
     lines = _lines(path)[1]
     if not lines or not lines[0].strip():
         msg = f"{path}: empty file (expected a CSV header line)"
         raise InvalidInputError(msg)
-    return [h.strip().lower() for h in lines[0].split(",")], lines[0]
+    return [h.strip().lower() for h in lines[0].split(",")], lines[0], lines
 
 
 def read_eth_points(path: str | Path) -> NDArray[np.float64]:
@@ -682,17 +682,19 @@ def read_eth_points(path: str | Path) -> NDArray[np.float64]:
     (``x``, ``y`` and ``z`` among them, any order; others ignored), then one point per line,
     comma-separated."""
     p = Path(path)
-    header, first = _csv_header(p)
+    header, first, lines = _csv_header(p)
     cols = []
     for c in ("x", "y", "z"):
         if c not in header:
             msg = f"{p}: the header has no {c!r} column (header: {first.strip()[:120]!r})"
             raise InvalidInputError(msg)
         cols.append(header.index(c))
+    if not any(line.strip() and not line.lstrip().startswith("#") for line in lines[1:]):
+        # (before loadtxt, which would warn about it first)
+        msg = f"{p}: the file holds no points"
+        raise InvalidInputError(msg)
     try:
-        with warnings.catch_warnings():  # a header alone: said below, as an error, not as numpy's warning
-            warnings.filterwarnings("ignore", "loadtxt: input contained no data", UserWarning)
-            arr = np.loadtxt(p, delimiter=",", skiprows=1, usecols=cols, dtype=np.float64, ndmin=2)
+        arr = np.loadtxt(p, delimiter=",", skiprows=1, usecols=cols, dtype=np.float64, ndmin=2)
     except ValueError as exc:
         msg = f"{p}: not a CSV table of numbers under its header ({exc})"
         raise InvalidInputError(msg) from None
@@ -711,7 +713,7 @@ def read_eth_poses(path: str | Path, *,
     the global frame: ``PointCloud<k> = T @ Hokuyo_<k>``). Columns are found by these header
     names; a file without them must have the 18 columns in that order."""
     p = Path(path)
-    header, _ = _csv_header(p)
+    header, _, _ = _csv_header(p)
     names = ["poseid", "timestamp"] + [f"t{r}{c}" for r in range(4) for c in range(4)]
     if all(n in header for n in names):
         cols = [header.index(n) for n in names]
