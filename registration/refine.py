@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 from .errors import InvalidInputError
 from .robust.models import validate_points
 
-__all__ = ["IcpResult", "icp", "evaluate_alignment"]
+__all__ = ["IcpResult", "icp", "evaluate_alignment", "convergence_criteria"]
 
 log = logging.getLogger(__name__)
 
@@ -97,6 +97,16 @@ def _check_pose(init: Any) -> FloatArray:
     return t
 
 
+def convergence_criteria(dist: float, convergence: float, max_iterations: int) -> Any:
+    """Open3D's ``ICPConvergenceCriteria`` for scanreg's stopping rule: an iteration that changes
+    the fitness by less than ``convergence`` and the inlier RMSE by less than ``convergence``
+    times the correspondence distance ``dist`` ends ICP (Open3D tests absolute changes)."""
+    import open3d as o3d
+
+    return o3d.pipelines.registration.ICPConvergenceCriteria(
+        relative_fitness=convergence, relative_rmse=convergence * dist, max_iteration=max_iterations)
+
+
 def _icp_step(s_pc: Any, t_pc: Any, t: FloatArray, dist: float, voxel: float, method: str,
               max_iterations: int, robust_kernel: bool,
               on_iteration: Callable[[int, FloatArray, float, float], None] | None = None, *,
@@ -106,9 +116,8 @@ def _icp_step(s_pc: Any, t_pc: Any, t: FloatArray, dist: float, voxel: float, me
     reg = o3d.pipelines.registration
     if method == "kiss":
         return _kiss_align(np.asarray(s_pc.points), np.asarray(t_pc.points), t, voxel, dist), -1
-    # Open3D stops when fitness and RMSE change by less than these, in absolute terms
-    d_fit, d_rmse = convergence, convergence * dist
-    criteria = reg.ICPConvergenceCriteria(relative_fitness=d_fit, relative_rmse=d_rmse, max_iteration=max_iterations)
+    criteria = convergence_criteria(dist, convergence, max_iterations)
+    d_fit, d_rmse = criteria.relative_fitness, criteria.relative_rmse  # the one-step path's test
     loss = reg.TukeyLoss(k=dist) if robust_kernel else reg.L2Loss()
     # point-to-plane uses the target's normals only; GICP the covariances of both
     for pc in ((s_pc, t_pc) if method == "gicp" else (t_pc,)):

@@ -318,6 +318,8 @@ def _open3d_icp(
     """Point-to-plane ICP at ``voxel`` in Open3D calls (scanreg's distance, iterations and stopping rule)."""
     import open3d as o3d
 
+    from ..refine import convergence_criteria
+
     reg = o3d.pipelines.registration
     t0 = time.perf_counter()
     dist = cfg.refine.distance * voxel
@@ -332,11 +334,7 @@ def _open3d_icp(
         dist,
         np.array(init, dtype=np.float64),
         reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=dist)),
-        reg.ICPConvergenceCriteria(  # scanreg's stopping rule too
-            relative_fitness=cfg.refine.convergence,
-            relative_rmse=cfg.refine.convergence * dist,
-            max_iteration=cfg.refine.max_iterations,
-        ),
+        convergence_criteria(dist, cfg.refine.convergence, cfg.refine.max_iterations),  # scanreg's stopping rule too
     )
     timings["refine"] = time.perf_counter() - t0
     return np.asarray(res.transformation, dtype=np.float64), float(res.fitness)
