@@ -20,6 +20,7 @@ from numpy.typing import NDArray
 from pydantic import Field
 
 from .errors import InvalidInputError, NoConsensusError
+from .poses import rigid_pose
 from .robust.models import validate_points
 from .settings import Settings
 from .visualize import IcpCallback, Visualizer
@@ -177,7 +178,8 @@ class RegistrationResult:
     ``fitness`` is the share of (downsampled) source points with a target point within the
     final correspondence distance, ``inlier_rmse`` their RMS distance; ``num_correspondences``
     the feature correspondences and ``num_inliers`` those the final transform explains (within
-    ICP's final correspondence distance);
+    ``refine.distance`` voxel sizes of the scale they were matched at: the matched points are
+    that scale's voxel centroids, so the finest scale's distance would be too strict for them);
     ``success`` the validity test; ``information`` the 6x6 information matrix of the final
     inliers; ``timings`` seconds per stage; ``diagnostics`` what each stage found.
     """
@@ -209,7 +211,8 @@ def choose_voxel_size(source: FloatArray, target: FloatArray, *, points_wanted: 
 
     Surfaces scale as the square of the voxel size, so a few corrections of
     ``v * sqrt(count / wanted)`` from a start at 1 % of the extent converge; they stop once
-    the count is within 5 % of the wish.
+    the count is within 5 % of the wish. A scan with fewer than twice ``points_wanted`` points
+    gets at least its median point spacing.
     """
     from .preprocess import _checked_size, _voxel_accumulate
 
@@ -227,7 +230,24 @@ def choose_voxel_size(source: FloatArray, target: FloatArray, *, points_wanted: 
         if abs(count - points_wanted) <= 0.05 * points_wanted:
             break
         v *= math.sqrt(count / points_wanted)
+    if 2 * points_wanted > big.shape[0]:
+        # the count cannot pass the scan's own: asked for more than half of it, the corrections
+        # shrink the voxel by (count / wanted)^2 in all, far below the points' spacing (a
+        # 400-point scan got 1e-6 of its extent, and no point had a neighbour for its features)
+        v = max(v, _spacing(big))
     return float(v)
+
+
+def _spacing(points: FloatArray) -> float:
+    """The median distance from a point to its nearest other point (up to 2,000 evenly spaced
+    points asked; coincident points count once)."""
+    from scipy.spatial import cKDTree
+
+    pts = np.unique(points, axis=0)
+    if pts.shape[0] < 2:
+        return 0.0
+    d, _ = cKDTree(pts).query(pts[:: max(1, pts.shape[0] // 2000)], k=2)
+    return float(np.median(d[:, 1]))
 
 
 def _rotation_deg(r: FloatArray) -> float:
@@ -301,7 +321,11 @@ def _add_time(timings: dict[str, float], stage: str, t0: float) -> None:
 def _input_cloud(name: str, pts: Any, pcfg: PreprocessConfig) -> FloatArray:
     from .preprocess import crop_range, drop_nonfinite
 
-    arr = np.asarray(pts, dtype=np.float64) if not isinstance(pts, np.ndarray) else pts
+    try:
+        arr = np.asarray(pts, dtype=np.float64) if not isinstance(pts, np.ndarray) else pts
+    except (TypeError, ValueError) as exc:  # ragged rows, strings
+        msg = f"{name} must be an (N, 3) array of numbers: {exc}"
+        raise InvalidInputError(msg) from None
     if arr.ndim != 2 or arr.shape[-1] != 3:
         msg = f"{name} must have shape (N, 3), got {arr.shape}"
         raise InvalidInputError(msg)
@@ -312,6 +336,17 @@ def _input_cloud(name: str, pts: Any, pcfg: PreprocessConfig) -> FloatArray:
         msg = f"{name} has {arr.shape[0]} usable points, need at least 10"
         raise InvalidInputError(msg)
     return validate_points(arr, (3,), name)
+
+
+def _without_ground(name: str, pts: FloatArray, voxel: float, seed: int | None) -> FloatArray:
+    from .preprocess import remove_ground
+
+    kept, _, _ = remove_ground(pts, voxel / 2.0, seed=seed)
+    if kept.shape[0] < 10:
+        msg = (f"{name}: ground removal keeps {kept.shape[0]} of {pts.shape[0]} points, need at least 10 "
+               f"(the scan is nearly all ground; set preprocess.remove_ground to false)")
+        raise InvalidInputError(msg)
+    return kept
 
 
 @dataclass(frozen=True, eq=False)
@@ -365,8 +400,6 @@ def prepare_target(target: Any, config: RegistrationConfig | None = None, *,
     features. ``register(source, prepared, config)`` then gives the result of
     ``register(source, target, config)`` with that voxel size, without the target's work.
     Raises :class:`InvalidInputError` for an unusable target."""
-    from .preprocess import remove_ground
-
     cfg = config if config is not None else RegistrationConfig()
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -375,7 +408,7 @@ def prepare_target(target: Any, config: RegistrationConfig | None = None, *,
                   cfg.voxel_size if cfg.voxel_size is not None else
                   choose_voxel_size(tgt, tgt, points_wanted=cfg.voxel_points))
     if cfg.preprocess.remove_ground:
-        tgt, _, _ = remove_ground(tgt, voxel / 2.0, seed=cfg.seed)
+        tgt = _without_ground("target", tgt, voxel, cfg.seed)
     centroid = tgt.mean(axis=0)
     tgt = tgt - centroid
     scales = sorted(set(cfg.scales) | {1.0}, reverse=True)
@@ -403,8 +436,6 @@ def register(source: Any, target: Any, config: RegistrationConfig | None = None,
     ``target`` may be a :class:`PreparedTarget` (:func:`prepare_target`): its preprocessing and
     features are reused, at its voxel size.
     """
-    from .preprocess import remove_ground
-
     cfg = config if config is not None else RegistrationConfig()
     vis = visualizer if visualizer is not None else _NO_VISUALIZER
     vis.configuration(cfg)
@@ -426,10 +457,7 @@ def register(source: Any, target: Any, config: RegistrationConfig | None = None,
         tgt = _input_cloud("target", target, cfg.preprocess)
     t_guess = None
     if init is not None:
-        t_guess = np.array(init, dtype=np.float64)
-        if t_guess.shape != (4, 4) or not np.isfinite(t_guess).all():
-            msg = f"init must be a finite 4x4 matrix, got shape {t_guess.shape}"
-            raise InvalidInputError(msg)
+        t_guess = rigid_pose(init, "init")
     if prepared is not None:
         voxel = prepared.voxel_size
     elif cfg.voxel_size is not None:
@@ -438,9 +466,9 @@ def register(source: Any, target: Any, config: RegistrationConfig | None = None,
         voxel = choose_voxel_size(src, tgt, points_wanted=cfg.voxel_points)
     diag["voxel_size"] = voxel
     if cfg.preprocess.remove_ground:
-        src, _, _ = remove_ground(src, voxel / 2.0, seed=cfg.seed)
+        src = _without_ground("source", src, voxel, cfg.seed)
         if prepared is None:
-            tgt, _, _ = remove_ground(tgt, voxel / 2.0, seed=cfg.seed)
+            tgt = _without_ground("target", tgt, voxel, cfg.seed)
     vis.scans(src, tgt)
     # Each cloud about its own centroid from here on: coordinates of 10^6 m (UTM) keep their
     # precision, and the voxel grids move with the clouds. Transforms and the visualiser's
@@ -585,14 +613,14 @@ def _refine(level: _Scale, fine: _Scale, t_init: FloatArray, rcfg: RefineConfig,
 
     dist = rcfg.distance * fine.voxel
     t = t_init
-    iterations: list[int] = []
+    iterations: list[int | None] = []  # None: not reported (no visualiser asked for every step)
     if rcfg.method != "none":
         # (point-to-plane ICP needs only the target's normals: the fine source's are not computed;
         # the coarse source alone would bias the result, its voxel centroids lie off curved surfaces)
         for lv in ((level, fine) if level is not fine else (fine,)):
             src_pc = _cloud(lv.points("source"), lv.normals("source") if rcfg.method == "gicp" else None)
             tgt_pc = _cloud(lv.points("target"), lv.normals("target") if rcfg.method != "kiss" else None)
-            t, its = _icp_step(src_pc, tgt_pc, t, rcfg.distance * lv.voxel, rcfg.distance * lv.voxel / 2.0, rcfg.method,
+            t, its = _icp_step(src_pc, tgt_pc, t, rcfg.distance * lv.voxel, lv.voxel, rcfg.method,
                                rcfg.max_iterations, True, on_iteration, convergence=rcfg.convergence)
             iterations.append(its)
     fit, rmse, ncorr, info = evaluate_alignment(fine.points("source"), fine.points("target"), t, dist,

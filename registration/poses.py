@@ -33,6 +33,7 @@ __all__ = [
     "read_3dmatch_log",
     "write_3dmatch_log",
     "read_stanford_conf",
+    "rigid_pose",
     "ORTHONORMAL_TOLERANCE",
     "LOG_ORTHONORMAL_TOLERANCE",
 ]
@@ -91,6 +92,19 @@ def _as_pose(value: ArrayLike, where: str, tol: float = ORTHONORMAL_TOLERANCE) -
         msg = f"{where}: expected a 4x4 (or 3x4) matrix, got shape {arr.shape}"
         raise InvalidInputError(msg)
     return _check_pose(arr, where, tol)
+
+
+def rigid_pose(value: ArrayLike, where: str = "pose", *,
+               tol: float = LOG_ORTHONORMAL_TOLERANCE) -> NDArray[np.float64]:
+    """A (4, 4) float64 rigid transform from ``value`` (4x4, or 3x4 without the last row): its
+    last row ``[0 0 0 1]``, its rotation orthonormal within ``tol`` (1e-3 by default: poses
+    written with 6 digits, and 3DMatch's ground truth, pass) and not a reflection, then replaced
+    by the nearest rotation, so that what is composed with it stays rigid. Raises
+    :class:`InvalidInputError` naming ``where`` and the numbers otherwise."""
+    t = _as_pose(value, where, tol)
+    u, _, vt = np.linalg.svd(t[:3, :3])
+    t[:3, :3] = u @ vt
+    return t
 
 
 def _lines(path: str | Path) -> tuple[Path, list[str]]:

@@ -35,14 +35,15 @@ IcpMethod = Literal["point_to_plane", "gicp", "kiss"]
 class IcpResult:
     """``transformation`` (4x4 ``T_target_source``) and Open3D's measures of the final fit:
     ``fitness`` (share of source points with a target point within the distance),
-    ``inlier_rmse``, ``num_correspondences``, ``information`` (6x6), iterations per level."""
+    ``inlier_rmse``, ``num_correspondences``, ``information`` (6x6), iterations per level (known
+    when ICP ran one iteration at a time, i.e. with ``on_iteration``; else None)."""
 
     transformation: FloatArray
     fitness: float
     inlier_rmse: float
     num_correspondences: int
     information: FloatArray
-    iterations: tuple[int, ...]
+    iterations: tuple[int | None, ...]  # None where not known (no on_iteration, or KISS-ICP)
     history: tuple[tuple[float, float], ...]  # (fitness, inlier_rmse) after each level
 
 
@@ -90,11 +91,9 @@ def evaluate_alignment(source: Any, target: Any, transformation: FloatArray,
 
 
 def _check_pose(init: Any) -> FloatArray:
-    t = np.eye(4) if init is None else np.array(init, dtype=np.float64)
-    if t.shape != (4, 4) or not np.isfinite(t).all():
-        msg = f"init must be a finite 4x4 matrix, got shape {t.shape}"
-        raise InvalidInputError(msg)
-    return t
+    from .poses import rigid_pose
+
+    return np.eye(4) if init is None else rigid_pose(init, "init")
 
 
 def convergence_criteria(dist: float, convergence: float, max_iterations: int) -> Any:
@@ -110,12 +109,14 @@ def convergence_criteria(dist: float, convergence: float, max_iterations: int) -
 def _icp_step(s_pc: Any, t_pc: Any, t: FloatArray, dist: float, voxel: float, method: str,
               max_iterations: int, robust_kernel: bool,
               on_iteration: Callable[[int, FloatArray, float, float], None] | None = None, *,
-              convergence: float = 1e-4) -> tuple[FloatArray, int]:
+              convergence: float = 1e-4) -> tuple[FloatArray, int | None]:
+    """ICP at one level: the pose, and the iterations it took (None where they are not known:
+    Open3D's one-call path and KISS-ICP do not report them)."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
     if method == "kiss":
-        return _kiss_align(np.asarray(s_pc.points), np.asarray(t_pc.points), t, voxel, dist), -1
+        return _kiss_align(np.asarray(s_pc.points), np.asarray(t_pc.points), t, voxel, dist), None
     criteria = convergence_criteria(dist, convergence, max_iterations)
     d_fit, d_rmse = criteria.relative_fitness, criteria.relative_rmse  # the one-step path's test
     loss = reg.TukeyLoss(k=dist) if robust_kernel else reg.L2Loss()
@@ -135,7 +136,7 @@ def _icp_step(s_pc: Any, t_pc: Any, t: FloatArray, dist: float, voxel: float, me
         raise InvalidInputError(msg)
     if on_iteration is None:
         res = run(t, criteria)
-        return np.asarray(res.transformation, dtype=np.float64), int(getattr(res, "num_iteration", -1))
+        return np.asarray(res.transformation, dtype=np.float64), None
     # one iteration at a time, with open3d's convergence test (absolute changes of fitness and
     # RMSE) between them, so that each step can be reported
     one = reg.ICPConvergenceCriteria(relative_fitness=0.0, relative_rmse=0.0, max_iteration=1)
@@ -170,8 +171,8 @@ def icp(
 
     ``voxel_sizes`` is the schedule (largest first); at level ``k`` the clouds are downsampled
     at ``voxel_sizes[k]`` and the correspondence distance is
-    ``max_correspondence_distance * voxel_sizes[k] / voxel_sizes[-1]``. A level of size 0 uses
-    the clouds as given, with ``source_normals``/``target_normals`` (N, 3) when supplied (the
+    ``max_correspondence_distance * voxel_sizes[k] / finest``, ``finest`` the smallest non-zero
+    size. A level of size 0 matches within ``max_correspondence_distance`` on the clouds as given, with ``source_normals``/``target_normals`` (N, 3) when supplied (the
     pipeline passes the clouds and normals its features were computed on, so nothing is
     computed twice). The final measures are taken at the last level. ``on_iteration``, if
     given, is called after every iteration with (iteration, T_target_source, fitness,
@@ -192,8 +193,8 @@ def icp(
     if not 0.0 < convergence < 1.0:
         msg = f"convergence must be in (0, 1), got {convergence}"
         raise InvalidInputError(msg)
-    finest = voxel_sizes[-1] or 1.0
-    iterations: list[int] = []
+    finest = min((v for v in voxel_sizes if v > 0), default=1.0)  # the reference of the distances
+    iterations: list[int | None] = []
     history: list[tuple[float, float]] = []
     s_pc = t_pc = None
     for v in voxel_sizes:
@@ -230,9 +231,14 @@ def _kiss_align(src: FloatArray, tgt: FloatArray, init: FloatArray, voxel: float
     cfg = load_config(None)
     vmap = VoxelHashMap(voxel_size=voxel, max_distance=1e9, max_points_per_voxel=cfg.mapping.max_points_per_voxel)
     vmap.add_points(tgt)
-    reg = Registration(max_num_iteration=cfg.registration.max_num_iterations,
-                       convergence_criterion=cfg.registration.convergence_criterion,
-                       max_num_threads=cfg.registration.max_num_threads)
-    pose = reg.align_points_to_map(points=src, voxel_map=vmap, initial_guess=init,
+    # positional: kiss-icp 1.0 names the first parameter max_num_iteration, 1.3 max_num_iterations
+    reg = Registration(cfg.registration.max_num_iterations, cfg.registration.convergence_criterion,
+                       cfg.registration.max_num_threads)
+    # Sophus aborts the process on a rotation orthogonal to less than about 1e-10 (the pose of a
+    # text file is 1e-7 off): it gets the nearest rotation (init is rigid, checked by the caller)
+    u, _, vt = np.linalg.svd(init[:3, :3])
+    guess = np.array(init, dtype=np.float64)
+    guess[:3, :3] = u @ vt
+    pose = reg.align_points_to_map(points=src, voxel_map=vmap, initial_guess=guess,
                                    max_correspondance_distance=dist, kernel=dist / 3.0)
     return np.asarray(pose, dtype=np.float64)

@@ -69,6 +69,17 @@ def test_time_budget_returns_the_best_so_far() -> None:
     assert r.elapsed < 2.0
 
 
+def test_a_time_budget_spent_before_the_first_batch_still_gets_an_answer() -> None:
+    """The budget counts from the call, the sampler's set-up included (a compatibility graph
+    can take longer than a tight budget): the first batch always runs. It once ran none and
+    raised 'all 0 minimal samples ... were degenerate'."""
+    s = synthetic.plane_points(2000, 0.5, 0.005, seed=25)  # the bound: about 52 samples
+    r = ransac(s.data, Plane(), 0.02, stopping=StoppingCriteria(time_budget=1e-9, max_iterations=10_000),
+               seed=1, local_optimizer=False)
+    assert r.stop_reason is StopReason.TIME_BUDGET
+    assert r.num_iterations == 32 and r.num_inliers >= 900  # the first batch, and a model
+
+
 def test_sprt_lowers_its_guesses_while_every_hypothesis_is_rejected() -> None:
     """While no hypothesis passes, SPRT's epsilon guess halves and delta stays at most half of
     it, even when the rejected hypotheses' own inliers (good ones among them) put the estimate

@@ -89,6 +89,37 @@ def test_coarse_to_fine_scales() -> None:
     assert [a["scale_voxel_size"] for a in strict.diagnostics["attempts"]] == [1.0, 0.4]
 
 
+def test_kiss_icp_refinement() -> None:
+    """``refine.method="kiss"`` (KISS-ICP's voxel-map registration) ends in a validated pose;
+    it once raised a TypeError (a keyword kiss-icp 1.3 renamed)."""
+    moved, target, t_true = _scene_pair(1)
+    res = register(moved, target, RegistrationConfig(voxel_size=0.5, refine={"method": "kiss"}))
+    assert res.success, res.diagnostics
+    re, te = _errors(np.asarray(res.transformation), t_true)
+    assert re < 0.5 and te < 0.1
+    assert res.diagnostics["attempts"][-1]["icp"]["iterations"] == [None] * len(res.diagnostics["attempts"][-1]["icp"]["iterations"])
+
+
+def test_a_small_scan_keeps_a_voxel_size_above_its_spacing() -> None:
+    """Without ``voxel_size``, a scan of fewer points than ``voxel_points`` asks for got a voxel
+    shrunk by (count / wanted)^2, far below its point spacing (400 points: 1e-6 of the extent),
+    and then no features. Now it gets at least its median spacing, and registers."""
+    from scipy.spatial import cKDTree
+
+    from registration.pipeline import choose_voxel_size
+
+    moved, target, t_true = _scene_pair(6)
+    rng = np.random.default_rng(0)
+    small_src = moved[rng.choice(moved.shape[0], 3000, replace=False)]
+    small_tgt = target[rng.choice(target.shape[0], 3000, replace=False)]
+    spacing = float(np.median(cKDTree(small_tgt).query(small_tgt, k=2)[0][:, 1]))
+    v = choose_voxel_size(small_src, small_tgt)  # 12,000 points wanted of 3,000
+    assert v >= 0.9 * spacing, (v, spacing)
+    res = register(small_src, small_tgt)
+    assert res.success, res.diagnostics
+    assert _errors(np.asarray(res.transformation), t_true)[0] < 2.0
+
+
 def test_result_is_immutable_and_json() -> None:
     moved, target, _ = _scene_pair(5)
     res = register(moved, target, RegistrationConfig(voxel_size=0.6))
@@ -104,8 +135,16 @@ def test_result_is_immutable_and_json() -> None:
     ("call", "pattern"),
     [
         (lambda: register(np.zeros((5, 2)), np.zeros((5, 3))), r"source must have shape \(N, 3\), got \(5, 2\)"),
+        (lambda: register([[1, 2, 3], [1, 2]], np.zeros((5, 3))), r"source must be an \(N, 3\) array of numbers: "),
+        (lambda: register("abc", np.zeros((5, 3))), r"source must be an \(N, 3\) array of numbers: "),
+        (lambda: register(np.random.rand(50, 3), np.random.rand(50, 3), init=[[1, 0], [0]]), r"init: not a numeric matrix"),
+        (lambda: register(np.random.rand(50, 3), np.random.rand(50, 3), init=np.diag([2.0, 2.0, 2.0, 1.0])),
+         r"init: rotation is not orthonormal: max \|R\^T R - I\| = 3 \(tolerance 0.001\)"),
+        (lambda: register(np.c_[np.random.rand(2000, 2) * 20, np.zeros(2000)], np.random.rand(3000, 3) * 20,
+                          RegistrationConfig(voxel_size=0.5, preprocess={"remove_ground": True})),
+         r"source: ground removal keeps 0 of 2000 points, need at least 10"),
         (lambda: register(np.full((50, 3), np.nan), np.random.rand(50, 3)), r"source has 0 usable points"),
-        (lambda: register(np.random.rand(50, 3), np.random.rand(50, 3), init=np.eye(3)), r"init must be a finite 4x4"),
+        (lambda: register(np.random.rand(50, 3), np.random.rand(50, 3), init=np.eye(3)), r"init: expected a 4x4 \(or 3x4\) matrix, got shape \(3, 3\)"),
         (lambda: RegistrationConfig(voxel_size=-1.0), r"voxel_size: input should be greater than 0, got -1.0"),
         (lambda: RegistrationConfig(refine={"method": "magic"}), r"refine: invalid RefineConfig: method: input should be 'point_to_plane', 'gicp', 'kiss' or 'none', got 'magic'$"),
         (lambda: RegistrationConfig(bogus=1), r"bogus: unknown option"),

@@ -8,7 +8,7 @@ import pytest
 from registration import InvalidInputError
 from registration.refine import icp
 
-from .conftest import assert_pose_close
+from .conftest import assert_pose_close, rotation_error_deg
 
 
 def _terrain(seed: int) -> np.ndarray:
@@ -59,3 +59,62 @@ def test_icp_refuses_a_convergence_outside_0_1(conv: float) -> None:
     pts = _terrain(0)[:500]
     with pytest.raises(InvalidInputError, match=r"convergence must be in \(0, 1\)"):
         icp(pts, pts, np.eye(4), voxel_sizes=(0.2,), max_correspondence_distance=0.6, convergence=conv)
+
+
+def test_icp_reports_iterations_only_where_they_are_known() -> None:
+    """Open3D's one-call ICP does not say how many iterations it ran: None, not a made-up -1."""
+    target = _terrain(0)
+    source, truth = _moved(_terrain(1), 3.0, (0.2, 0.1, 0.0))
+    plain = icp(source, target, np.eye(4), voxel_sizes=(0.4, 0.2), max_correspondence_distance=0.6)
+    assert plain.iterations == (None, None)
+    stepped = icp(source, target, np.eye(4), voxel_sizes=(0.4, 0.2), max_correspondence_distance=0.6,
+                  on_iteration=lambda i, t, f, r: None)
+    assert all(isinstance(n, int) and n >= 1 for n in stepped.iterations), stepped.iterations
+    assert_pose_close(plain.transformation, truth, 0.05, 0.01)
+
+
+def test_kiss_icp_method_refines_from_a_text_file_pose() -> None:
+    """KISS-ICP's registration (``method="kiss"``) converges; a start whose rotation is
+    orthonormal to 1e-7 only (6 digits, as read from a text file) is accepted: Sophus would
+    abort the process on it, so the nearest rotation is what KISS-ICP gets."""
+    target = _terrain(0)
+    source, truth = _moved(_terrain(1), 3.0, (0.2, -0.1, 0.02))
+    start = np.round(np.eye(4), 6)
+    start[:3, :3] = np.round(_moved(target, 1.0, (0.0, 0.0, 0.0))[1][:3, :3], 6)  # 1 degree, 6 digits
+    assert rotation_error_deg(start[:3, :3], truth[:3, :3]) > 1.9  # and 0.22 m off
+    res = icp(source, target, start, voxel_sizes=(0.4, 0.2), max_correspondence_distance=0.6, method="kiss")
+    # point-to-point on a voxel map of 20 points a voxel: looser than point-to-plane's 0.05 deg, 1 cm
+    assert_pose_close(res.transformation, truth, 0.3, 0.1)
+    assert res.iterations == (None, None) and 0.9 < res.fitness <= 1.0
+
+
+@pytest.mark.parametrize(("init", "pattern"), [
+    (np.diag([2.0, 2.0, 2.0, 1.0]), r"init: rotation is not orthonormal: max \|R\^T R - I\| = 3 \(tolerance 0.001\)"),
+    (np.diag([1.0, 1.0, -1.0, 1.0]), r"init: rotation has det -1, expected \+1"),
+    (np.eye(3), r"init: expected a 4x4 \(or 3x4\) matrix, got shape \(3, 3\)"),
+])
+def test_icp_refuses_an_init_that_is_not_rigid(init: np.ndarray, pattern: str) -> None:
+    pts = _terrain(0)[:500]
+    with pytest.raises(InvalidInputError, match=pattern):
+        icp(pts, pts, init, voxel_sizes=(0.2,), max_correspondence_distance=0.6)
+
+
+def test_icp_distances_of_a_schedule_that_ends_in_the_clouds_as_given(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A level's distance is ``max_correspondence_distance`` times its voxel over the smallest
+    non-zero one; a final level 0 (the clouds as given) matches within the distance itself.
+    (0.5, 0) once gave its 0.5 level half the final level's distance."""
+    import registration.refine as refine
+
+    seen: list[tuple[float, float]] = []
+    step = refine._icp_step
+
+    def spy(s_pc, t_pc, t, dist, voxel, *args, **kwargs):  # type: ignore[no-untyped-def]
+        seen.append((dist, voxel))
+        return step(s_pc, t_pc, t, dist, voxel, *args, **kwargs)
+
+    monkeypatch.setattr(refine, "_icp_step", spy)
+    pts = _terrain(0)[::4]
+    for schedule, expected in (((1.0, 0.5), [2.0, 1.0]), ((0.5, 0.0), [1.0, 1.0]), ((1.0, 0.5, 0.0), [2.0, 1.0, 1.0])):
+        seen.clear()
+        icp(pts, pts, np.eye(4), voxel_sizes=schedule, max_correspondence_distance=1.0)
+        assert [d for d, _ in seen] == expected, (schedule, seen)

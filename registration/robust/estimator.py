@@ -308,7 +308,9 @@ def run_prepared(
     per_sample = float(n)  # residuals read per drawn sample, as last seen
 
     while t < stop.max_iterations:
-        if deadline is not None and time.perf_counter() >= deadline:
+        # the first batch always runs: a budget spent by the sampler's set-up (a compatibility
+        # graph) still gets an answer
+        if deadline is not None and t > 0 and time.perf_counter() >= deadline:
             reason = StopReason.TIME_BUDGET
             break
         b = min(batch, stop.max_iterations - t)

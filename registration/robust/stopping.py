@@ -37,7 +37,7 @@ class StoppingCriteria(Settings):
     max_iterations: int = Field(100_000, ge=1)
     min_iterations: int = Field(0, ge=0)
     stop_inliers: int | None = Field(None, ge=1)  # stop once the consensus has this many
-    time_budget: float | None = Field(None, gt=0)  # seconds; the best model so far is returned
+    time_budget: float | None = Field(None, gt=0)  # seconds from the call (the first batch always runs); the best model so far is returned
 
     @model_validator(mode="after")
     def _min_below_max(self) -> StoppingCriteria:
