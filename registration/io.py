@@ -98,11 +98,14 @@ def _read_npy(path: Path) -> NDArray[np.float64]:
         # dict whose keys mix types makes numpy's sorted(d.keys()) raise TypeError
         msg = f"{path}: not a readable .npy array (header: {type(exc).__name__}: {str(exc)[:200]})"
         raise InvalidInputError(msg) from None
+    if any(type(d) is not int for d in shape):  # (True, 3) passes the header check, then np.load raises TypeError
+        msg = f"{path}: header declares an array of shape {shape}, whose dimensions are not all integers"
+        raise InvalidInputError(msg)
     if any(not 0 <= d < 2**63 for d in shape):  # numpy counts the elements in int64
         msg = f"{path}: header declares an array of shape {shape}, a dimension outside 0 .. 2**63 - 1"
         raise InvalidInputError(msg)
     need = math.prod(shape) * dtype.itemsize
-    if need > avail:
+    if need != avail:  # short: truncated; long: not what np.save writes (PLY and PCD refuse a surplus too)
         msg = (f"{path}: header declares an array of shape {shape} and dtype {dtype} ({need} bytes), "
                f"the file holds {avail} bytes of data")
         raise InvalidInputError(msg)
@@ -277,6 +280,10 @@ def _parse_ply_header(path: Path, lines: list[str]) -> tuple[str, list[_PlyEleme
             if len(words) == 5 and words[1] == "list":
                 prop = _PlyProperty(words[4], _ply_type(path, lineno, words[3]),
                                     _ply_type(path, lineno, words[2]))
+                if np.dtype(prop.count_dtype).kind not in "iu":  # a NaN, inf or 0.5 of items
+                    msg = (f"{path} line {lineno}: the count of list property {words[4]!r} has type "
+                           f"{words[2]!r}, not an integer type")
+                    raise InvalidInputError(msg)
             elif len(words) == 3:
                 prop = _PlyProperty(words[2], _ply_type(path, lineno, words[1]))
             else:
@@ -323,7 +330,7 @@ def _skip_binary_element(path: Path, element: _PlyElement, data: bytes, pos: int
         if end > len(data):
             raise InvalidInputError(truncated)
         return end
-    for _ in range(element.count):
+    for row in range(element.count):
         for p in element.props:
             item = np.dtype(p.dtype).itemsize
             if p.count_dtype is None:
@@ -333,6 +340,10 @@ def _skip_binary_element(path: Path, element: _PlyElement, data: bytes, pos: int
             if pos + size > len(data):
                 raise InvalidInputError(truncated)
             (n,) = struct.unpack_from(endian + np.dtype(p.count_dtype).char, data, pos)
+            if n < 0:  # a signed count: it would step back into the header
+                msg = (f"{path}: element {element.name!r} row {row}: list property {p.name!r} "
+                       f"declares {n} items")
+                raise InvalidInputError(msg)
             pos += size + int(n) * item
     if pos > len(data):
         raise InvalidInputError(truncated)

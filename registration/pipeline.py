@@ -21,7 +21,7 @@ from pydantic import Field
 
 from .errors import InvalidInputError, NoConsensusError
 from .poses import rigid_pose
-from .robust.models import validate_points
+from .robust.models import as_float_array, validate_points
 from .settings import Settings
 from .visualize import IcpCallback, Visualizer
 
@@ -81,6 +81,8 @@ class GlobalConfig(Settings):
     threshold: float = Field(1.5, gt=0)  # inlier distance, in voxel sizes
     edge_length_ratio: float = Field(0.9, ge=0, lt=1)
     confidence: float = Field(0.999, gt=0, lt=1)
+    # both per run of the engine: each estimate ("auto": the uniform and the graph-guided run),
+    # each alternative and each rival search has its own
     max_iterations: int = Field(100_000, ge=1)
     time_budget: float | None = Field(None, gt=0)
     max_correspondences: int = Field(8000, ge=3)  # the best by quality are kept
@@ -321,13 +323,13 @@ def _add_time(timings: dict[str, float], stage: str, t0: float) -> None:
 def _input_cloud(name: str, pts: Any, pcfg: PreprocessConfig) -> FloatArray:
     from .preprocess import crop_range, drop_nonfinite
 
-    try:
-        arr = np.asarray(pts, dtype=np.float64) if not isinstance(pts, np.ndarray) else pts
-    except (TypeError, ValueError) as exc:  # ragged rows, strings
-        msg = f"{name} must be an (N, 3) array of numbers: {exc}"
-        raise InvalidInputError(msg) from None
+    arr = as_float_array(pts, name)  # ragged rows, strings, complex numbers: refused
     if arr.ndim != 2 or arr.shape[-1] != 3:
         msg = f"{name} must have shape (N, 3), got {arr.shape}"
+        raise InvalidInputError(msg)
+    if arr.shape[0] and not np.isfinite(arr).all() and not np.isfinite(arr).all(axis=1).any():
+        # said here, as the one error, rather than after drop_nonfinite's warning
+        msg = f"{name} has 0 usable points: all {arr.shape[0]} have NaN or inf coordinates"
         raise InvalidInputError(msg)
     arr, _ = drop_nonfinite(arr)
     if pcfg.min_range is not None or pcfg.max_range is not None:
@@ -336,6 +338,16 @@ def _input_cloud(name: str, pts: Any, pcfg: PreprocessConfig) -> FloatArray:
         msg = f"{name} has {arr.shape[0]} usable points, need at least 10"
         raise InvalidInputError(msg)
     return validate_points(arr, (3,), name)
+
+
+def _config(config: Any) -> RegistrationConfig:
+    if config is None:
+        return RegistrationConfig()
+    if not isinstance(config, RegistrationConfig):
+        msg = (f"config must be a RegistrationConfig or None, got {type(config).__name__} "
+               f"(RegistrationConfig(**d) or RegistrationConfig.model_validate(d) makes one of a dict)")
+        raise InvalidInputError(msg)
+    return config
 
 
 def _without_ground(name: str, pts: FloatArray, voxel: float, seed: int | None) -> FloatArray:
@@ -400,7 +412,7 @@ def prepare_target(target: Any, config: RegistrationConfig | None = None, *,
     features. ``register(source, prepared, config)`` then gives the result of
     ``register(source, target, config)`` with that voxel size, without the target's work.
     Raises :class:`InvalidInputError` for an unusable target."""
-    cfg = config if config is not None else RegistrationConfig()
+    cfg = _config(config)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     tgt = _input_cloud("target", target, cfg.preprocess)
@@ -436,7 +448,7 @@ def register(source: Any, target: Any, config: RegistrationConfig | None = None,
     ``target`` may be a :class:`PreparedTarget` (:func:`prepare_target`): its preprocessing and
     features are reused, at its voxel size.
     """
-    cfg = config if config is not None else RegistrationConfig()
+    cfg = _config(config)
     vis = visualizer if visualizer is not None else _NO_VISUALIZER
     vis.configuration(cfg)
     timings: dict[str, float] = {}

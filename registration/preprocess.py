@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 from .checks import integer_at_least, positive_number
 from .errors import InvalidInputError
 from .fitting import fit_plane
-from .robust.models import validate_points
+from .robust.models import as_float_array, validate_points
 
 __all__ = [
     "drop_nonfinite",
@@ -73,11 +73,7 @@ def drop_nonfinite(points: Any) -> tuple[FloatArray, BoolArray]:
     the (N,) mask of kept rows. All rows may be dropped (then a warning is logged). Raises
     :class:`InvalidInputError` for a wrong shape or an empty input.
     """
-    try:
-        arr = np.asarray(points, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        msg = f"points must be a numeric array, got {type(points).__name__}: {exc}"
-        raise InvalidInputError(msg) from None
+    arr = as_float_array(points)
     if arr.ndim != 2 or arr.shape[1] != 3:
         msg = f"points must have shape (N, 3), got {arr.shape}"
         raise InvalidInputError(msg)

@@ -39,6 +39,9 @@ def test_error_hierarchy() -> None:
          r"1 rows with NaN or inf values \(first at row 2\)"),
         (lambda: fit_plane(np.where(np.arange(600).reshape(200, 3) % 50 == 1, np.inf, GOOD), 0.1),
          r"12 rows with NaN or inf"),
+        # past 1e15 (1e200 here) the degeneracy test's eigenvalue solver raised LinAlgError
+        (lambda: fit_plane(np.full((10, 3), 1e200), 0.1), r"points: a coordinate reaches 1e\+200, beyond the 1e\+15 supported"),
+        (lambda: fit_plane(GOOD.astype(complex), 0.1), r"points must be a real numeric array, got dtype complex128"),
         (lambda: fit_plane(GOOD, 0.0), r"threshold must be positive and finite, got 0.0"),
         (lambda: fit_plane(GOOD, -1), r"got -1"),
         (lambda: fit_plane(GOOD, float("nan")), r"got nan"),

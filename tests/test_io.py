@@ -276,6 +276,22 @@ _XYZ_F4 = b"property float x\nproperty float y\nproperty float z\n"
         ("cutface.ply", b"ply\nformat binary_little_endian 1.0\nelement face 3\nproperty list uchar int vi\n"
          b"element vertex 1\n" + _XYZ_F4 + b"end_header\n\x03" + bytes(12),
          r"the file ends inside element 'face' \(declared 3 rows\), before the vertices"),
+        # a signed list count below zero stepped back into the header (-3: the header's bytes read
+        # as vertices; -128: a ValueError), a float one raised on NaN or inf and took 0.5 for 0
+        ("negcount.ply", b"ply\nformat binary_little_endian 1.0\nelement face 1\nproperty list char int vi\n"
+         b"element vertex 1\n" + _XYZ_F4 + b"end_header\n\xfd" + bytes(12),
+         r"element 'face' row 0: list property 'vi' declares -3 items"),
+        ("floatcount.ply", b"ply\nformat binary_little_endian 1.0\nelement face 1\nproperty list float int vi\n"
+         b"element vertex 1\n" + _XYZ_F4 + b"end_header\n" + struct.pack("<f", float("nan")) + bytes(12),
+         r"floatcount.ply line 4: the count of list property 'vi' has type 'float', not an integer type"),
+        # .npy: a bool in the shape passed the header check and np.load raised TypeError; bytes
+        # after the data were accepted
+        ("boolshape.npy", b"\x93NUMPY\x01\x00" + struct.pack("<H", 118)
+         + b"{'descr': '<f8', 'fortran_order': False, 'shape': (True, 3), }".ljust(117) + b"\n" + bytes(48),
+         r"header declares an array of shape \(True, 3\), whose dimensions are not all integers"),
+        ("surplus.npy", b"\x93NUMPY\x01\x00" + struct.pack("<H", 118)
+         + b"{'descr': '<f8', 'fortran_order': False, 'shape': (1, 3), }".ljust(117) + b"\n" + bytes(24 + 8),
+         r"header declares an array of shape \(1, 3\) and dtype float64 \(24 bytes\), the file holds 32 bytes"),
         # PCD
         ("nodata.pcd", b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 1\n",
          r"no points could be read: the PCD header has no DATA line"),

@@ -135,8 +135,14 @@ def test_result_is_immutable_and_json() -> None:
     ("call", "pattern"),
     [
         (lambda: register(np.zeros((5, 2)), np.zeros((5, 3))), r"source must have shape \(N, 3\), got \(5, 2\)"),
-        (lambda: register([[1, 2, 3], [1, 2]], np.zeros((5, 3))), r"source must be an \(N, 3\) array of numbers: "),
-        (lambda: register("abc", np.zeros((5, 3))), r"source must be an \(N, 3\) array of numbers: "),
+        (lambda: register([[1, 2, 3], [1, 2]], np.zeros((5, 3))), r"source must be a numeric array, got list: "),
+        (lambda: register("abc", np.zeros((5, 3))), r"source must be a numeric array, got str"),
+        (lambda: register(np.random.rand(50, 3).astype(complex), np.random.rand(50, 3)),
+         r"source must be a real numeric array, got dtype complex128"),
+        (lambda: register(np.random.rand(50, 3), np.full((50, 3), 1e300)),
+         r"target: a coordinate reaches 1e\+300, beyond the 1e\+15 supported"),
+        (lambda: register(np.random.rand(50, 3), np.random.rand(50, 3), {"voxel_size": 0.1}),
+         r"config must be a RegistrationConfig or None, got dict"),
         (lambda: register(np.random.rand(50, 3), np.random.rand(50, 3), init=[[1, 0], [0]]), r"init: not a numeric matrix"),
         (lambda: register(np.random.rand(50, 3), np.random.rand(50, 3), init=np.diag([2.0, 2.0, 2.0, 1.0])),
          r"init: rotation is not orthonormal: max \|R\^T R - I\| = 3 \(tolerance 0.001\)"),
@@ -155,6 +161,13 @@ def test_result_is_immutable_and_json() -> None:
 def test_bad_input(call, pattern: str) -> None:  # type: ignore[no-untyped-def]
     with pytest.raises(InvalidInputError, match=pattern):
         call()
+
+
+def test_a_scan_without_a_finite_point_is_one_error_and_no_warning(caplog: pytest.LogCaptureFixture) -> None:
+    """The CLI prints one line for bad input: drop_nonfinite's warning came first, then the error."""
+    with caplog.at_level("DEBUG"), pytest.raises(InvalidInputError, match=r"source has 0 usable points: all 5 have NaN or inf"):
+        register(np.full((5, 3), np.nan), np.random.rand(50, 3))
+    assert [r for r in caplog.records if r.levelname == "WARNING"] == []
 
 
 @pytest.fixture(scope="module")

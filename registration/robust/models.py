@@ -66,13 +66,30 @@ class Model(Protocol):
         ...
 
 
-def validate_points(points: Any, dims: tuple[int, ...], what: str = "points") -> FloatArray:
-    """Return ``points`` as a C-contiguous (N, D) float64 array, D in ``dims``; raise otherwise."""
+MAX_COORDINATE = 1e15
+"""Largest coordinate magnitude accepted: float64 resolves 0.125 there, and sums of squares of
+10^6 such points stay far from overflow (at 1e200 eigenvalue solvers fail to converge)."""
+
+
+def as_float_array(points: Any, what: str = "points") -> FloatArray:
+    """``points`` as a float64 array (no copy when it is one), refusing what would convert with
+    a loss or not at all: complex numbers (numpy drops the imaginary part with a warning),
+    booleans, strings, dates, ragged lists."""
+    kind = points.dtype.kind if isinstance(points, np.ndarray) else "f"
+    if kind not in "iufO":
+        msg = f"{what} must be a real numeric array, got dtype {points.dtype}"
+        raise InvalidInputError(msg)
     try:
-        arr = np.asarray(points, dtype=np.float64)
+        return np.asarray(points, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         msg = f"{what} must be a numeric array, got {type(points).__name__}: {exc}"
         raise InvalidInputError(msg) from None
+
+
+def validate_points(points: Any, dims: tuple[int, ...], what: str = "points") -> FloatArray:
+    """Return ``points`` as a C-contiguous (N, D) float64 array, D in ``dims``, finite and within
+    :data:`MAX_COORDINATE`; raise :class:`InvalidInputError` otherwise."""
+    arr = as_float_array(points, what)
     if arr.ndim != 2 or arr.shape[1] not in dims:
         want = " or ".join(f"(N, {d})" for d in dims)
         msg = f"{what} must have shape {want}, got {arr.shape}"
@@ -81,6 +98,11 @@ def validate_points(points: Any, dims: tuple[int, ...], what: str = "points") ->
         bad = ~np.isfinite(arr).all(axis=1)
         first = int(np.flatnonzero(bad)[0])
         msg = f"{what} contain {int(bad.sum())} rows with NaN or inf values (first at row {first})"
+        raise InvalidInputError(msg)
+    top = float(np.abs(arr).max()) if arr.size else 0.0
+    if top > MAX_COORDINATE:
+        msg = (f"{what}: a coordinate reaches {top:.3g}, beyond the {MAX_COORDINATE:g} supported "
+               f"(float64 resolves only {float(np.spacing(top)):.3g} there)")
         raise InvalidInputError(msg)
     return np.ascontiguousarray(arr)
 
