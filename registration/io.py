@@ -484,7 +484,7 @@ def _pcd_count(path: Path, header: dict[str, tuple[int, list[str]]]) -> int:
     points, width, height = number("POINTS"), number("WIDTH"), number("HEIGHT")
     grid = None if width is None else width * (1 if height is None else height)
     if points is not None and grid is not None and points != grid:
-        msg = f"{path}: header declares POINTS {points} but WIDTH*HEIGHT = {width}*{height or 1} = {grid}"
+        msg = f"{path}: header declares POINTS {points} but WIDTH*HEIGHT = {width}*{1 if height is None else height} = {grid}"
         raise InvalidInputError(msg)
     n = points if points is not None else grid
     if n is None:

@@ -448,6 +448,8 @@ def register(source: Any, target: Any, config: RegistrationConfig | None = None,
     ``target`` may be a :class:`PreparedTarget` (:func:`prepare_target`): its preprocessing and
     features are reused, at its voxel size.
     """
+    from .preprocess import _checked_size
+
     cfg = _config(config)
     vis = visualizer if visualizer is not None else _NO_VISUALIZER
     vis.configuration(cfg)
@@ -488,6 +490,8 @@ def register(source: Any, target: Any, config: RegistrationConfig | None = None,
     c_src = src.mean(axis=0)
     c_tgt = prepared.centroid if prepared is not None else tgt.mean(axis=0)
     src, tgt = src - c_src, tgt - c_tgt
+    for cloud in (src, tgt):  # said for the voxel size asked, before a scale's multiple of it
+        _checked_size(cloud, voxel)
     if t_guess is not None:
         t_guess = _translation(-c_tgt) @ t_guess @ _translation(c_src)
     shown = vis

@@ -299,6 +299,8 @@ _XYZ_F4 = b"property float x\nproperty float y\nproperty float z\n"
          r"mode.pcd line 11: unknown DATA 'binary_lzma'"),
         ("grid.pcd", _pcd_header("x y z", "4 4 4", "F F F", "1 1 1", 10, "ascii", width=4, height=2),
          r"header declares POINTS 10 but WIDTH\*HEIGHT = 4\*2 = 8"),
+        ("height0.pcd", _pcd_header("x y z", "4 4 4", "F F F", "1 1 1", 4, "ascii", width=4, height=0),
+         r"header declares POINTS 4 but WIDTH\*HEIGHT = 4\*0 = 0$"),  # once said 4*1 = 0
         ("nox.pcd", _pcd_header("a y z", "4 4 4", "F F F", "1 1 1", 1, "ascii") + b"1 2 3\n",
          r"not a point cloud: the PCD has no x field \(FIELDS a y z\)"),
         ("sizes.pcd", _pcd_header("x y z", "4 4", "F F F", "1 1 1", 1, "ascii") + b"1 2 3\n",

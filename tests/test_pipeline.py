@@ -152,6 +152,9 @@ def test_result_is_immutable_and_json() -> None:
         (lambda: register(np.full((50, 3), np.nan), np.random.rand(50, 3)), r"source has 0 usable points"),
         (lambda: register(np.random.rand(50, 3), np.random.rand(50, 3), init=np.eye(3)), r"init: expected a 4x4 \(or 3x4\) matrix, got shape \(3, 3\)"),
         (lambda: RegistrationConfig(voxel_size=-1.0), r"voxel_size: input should be greater than 0, got -1.0"),
+        # named for the size asked: the coarse scale's 2.5x was named before
+        (lambda: register(np.random.rand(50, 3), np.random.rand(50, 3), RegistrationConfig(voxel_size=1e-300)),
+         r"voxel_size 1e-300 is too small for points reaching"),
         (lambda: RegistrationConfig(refine={"method": "magic"}), r"refine: invalid RefineConfig: method: input should be 'point_to_plane', 'gicp', 'kiss' or 'none', got 'magic'$"),
         (lambda: RegistrationConfig(bogus=1), r"bogus: unknown option"),
         (lambda: RegistrationConfig(scales=()), r"scales: "),
