@@ -182,8 +182,10 @@ class RegistrationResult:
     the feature correspondences and ``num_inliers`` those the final transform explains (within
     ``refine.distance`` voxel sizes of the scale they were matched at: the matched points are
     that scale's voxel centroids, so the finest scale's distance would be too strict for them);
-    ``success`` the validity test; ``information`` the 6x6 information matrix of the final
-    inliers; ``timings`` seconds per stage; ``diagnostics`` what each stage found.
+    ``success`` the validity test (when False, ``transformation`` is the last pose refused at
+    the finest scale tried, or the translation between the scans' centroids when that scale
+    estimated none); ``information`` the 6x6 information matrix of the final inliers;
+    ``timings`` seconds per stage; ``diagnostics`` what each stage found.
     """
 
     transformation: FloatArray

@@ -321,3 +321,33 @@ def test_rerun_recordings_per_run(tmp_path: Path, failures_only: bool) -> None:
     assert files == expected
     for name in files:
         assert (rec / name).stat().st_size > 10_000
+
+
+def test_pose_errors_are_judged_in_the_undisplaced_sources_frame() -> None:
+    """The displacement moves the source's origin far away (up to half its extent): judged in the
+    displaced frame, the rotation error of an estimate moved its translation error by the lever
+    of that origin. Judged in the source's own frame, an estimate 0.5 deg off about the sensor
+    is 0.5 deg and 0 m off, wherever the displacement put the source."""
+    from registration.bench.suites import pose_errors
+    from registration.pairs import random_motion
+
+    rng = np.random.default_rng(3)
+    truth = random_motion(rng, 2.0)  # the pair's own T_target_source
+    d = random_motion(rng, 100.0)
+    d[:3, 3] = [100.0, -80.0, 20.0]
+    moved_truth = truth @ np.linalg.inv(d)  # what `displaced` gives for the moved source
+    c, s = np.cos(np.radians(0.5)), np.sin(np.radians(0.5))
+    tilt = np.eye(4)
+    tilt[:3, :3] = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
+    estimate = truth @ tilt @ np.linalg.inv(d)  # 0.5 deg off about the source's own origin
+    rot, trans = pose_errors(estimate, moved_truth, truth)
+    assert rot == pytest.approx(0.5, abs=1e-9) and trans == pytest.approx(0.0, abs=1e-9)
+    rot_d, trans_d = pose_errors(estimate, moved_truth)  # in the displaced frame: the lever
+    assert rot_d == pytest.approx(0.5, abs=1e-9) and trans_d > 1.0
+    # the cases of a suite carry the pair's truth and judge with it
+    pair = Pair("p", rng.random((50, 3)) * 200.0, rng.random((50, 3)), truth, 5.0, 0.6)
+    (case,) = pair_cases(BenchPair("real", "test", pair), 1, 0)
+    np.testing.assert_array_equal(case.original, truth)
+    d_case = np.linalg.solve(case.truth, truth)  # the case's displacement: truth = original @ inv(D)
+    assert np.linalg.norm(d_case[:3, 3]) > 10.0
+    assert case.errors(truth @ tilt @ np.linalg.inv(d_case)) == pytest.approx((0.5, 0.0), abs=1e-6)

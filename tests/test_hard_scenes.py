@@ -217,6 +217,6 @@ def test_simulated_streets_far_apart_claim_success_only_when_right(name: str) ->
     for case in pair_cases(bp, 3, 0):
         res = register(case.source, case.target, RegistrationConfig(seed=case.seed))
         _finite(res)
-        rot, trans = _errors(np.asarray(res.transformation), case.truth)
+        rot, trans = case.errors(np.asarray(res.transformation))
         right = rot < case.rot_tol_deg and trans < case.trans_tol
         assert right or not res.success, (name, case.trial, rot, trans, res.diagnostics.get("attempts"))

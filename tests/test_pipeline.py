@@ -20,13 +20,19 @@ from registration.poses import read_pose
 from .conftest import rotation_error_deg
 
 
-def _errors(t_est: np.ndarray, t_true: np.ndarray) -> tuple[float, float]:
+def _errors(t_est: np.ndarray, t_true: np.ndarray, original: np.ndarray | None = None) -> tuple[float, float]:
+    """Rotation and translation errors; with ``original`` (the truth before ``displaced``), in the
+    undisplaced source's frame, as the benchmark judges them."""
+    from registration.bench.suites import pose_errors
+
+    if original is not None:
+        return pose_errors(t_est, t_true, original)
     return rotation_error_deg(t_est[:3, :3], t_true[:3, :3]), float(np.linalg.norm(t_est[:3, 3] - t_true[:3, 3]))
 
 
 def _check(pair: Pair, source: np.ndarray, t_true: np.ndarray, **cfg: object) -> None:
     res = register(source, pair.target, RegistrationConfig(**cfg))
-    re, te = _errors(np.asarray(res.transformation), t_true)
+    re, te = _errors(np.asarray(res.transformation), t_true, pair.T_target_source)
     assert res.success, (pair.name, res.diagnostics)
     assert re < pair.rot_tol_deg and te < pair.trans_tol, (pair.name, re, te, res.diagnostics)
     assert res.transformation.shape == (4, 4) and res.information.shape == (6, 6)
@@ -274,7 +280,7 @@ def test_success_is_only_claimed_when_right_on_a_hard_partial_overlap(pairs: dic
     for seed in range(3):
         moved, t_true = displaced(part, np.random.default_rng(seed))
         res = register(moved, pair.target)
-        re, te = _errors(np.asarray(res.transformation), t_true)
+        re, te = _errors(np.asarray(res.transformation), t_true, pair.T_target_source)
         right = re < pair.rot_tol_deg and te < pair.trans_tol
         assert right or not res.success, (seed, re, te, res.diagnostics)
         solved += right and res.success

@@ -16,7 +16,8 @@ the target as (N, 3) float64 arrays, timed from there (features included):
 * ``kiss-matcher``: ``KISSMatcher(KISSMatcherConfig(voxel)).estimate`` in a worker process
   (:mod:`registration.bench.kiss_worker`), the voxel raised to the smallest KISS-Matcher
   accepts where scanreg's is below it; ``kiss-matcher+icp``: its estimate refined by
-  :func:`registration.refine.icp` with scanreg's schedule;
+  :func:`registration.refine.icp` at the voxel size (one level), with scanreg's distance,
+  iterations and stopping rule;
 * ``scanreg-global`` / ``open3d-global`` (analysis): the global stage alone on the SAME
   correspondences, those :func:`register` matches at its finest scale (the voxel size; it
   tries a coarser one first), computed untimed with scanreg's stage functions; then scanreg's
@@ -189,7 +190,8 @@ class CaseContext:
 
 
 def _scanreg_correspondences(case: PairCase, cfg: RegistrationConfig, voxel: float) -> SharedCorrespondences:
-    # The steps of registration.pipeline._attempt at its finest scale, in public calls. (Its first,
+    # The steps of registration.pipeline._attempt at its finest scale, in public calls, on the clouds
+    # as given (register centres them first: its voxel grid, so its matches, differ a little). (Its first,
     # coarser scale would judge an unrefined estimate on clouds of 2.5 voxels against tolerances
     # of a voxel or so.)
     from ..features import compute_fpfh

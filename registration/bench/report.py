@@ -127,8 +127,8 @@ def _header(res: BenchResult) -> list[str]:
     lines = [
         "# scanreg benchmarks",
         "",
-        "Written by `scanreg bench`: every method runs in one process on the same pairs with the same random "
-        "displacements, and every number and verdict below is computed from that run. `make bench` runs "
+        "Written by `scanreg bench`: every method runs in one run (KISS-Matcher in a worker process) on "
+        "the same pairs with the same random displacements, and every number and verdict below is computed from that run. `make bench` runs "
         "`scanreg bench --suite all --out bench-out` and copies `bench-out/report.md` to `BENCHMARKS.md`; "
         f"`{RESULTS_NAME}` beside the report holds every run (one row per pair, method and trial).",
         "",
@@ -203,7 +203,10 @@ def _methods_section(res: BenchResult) -> list[str]:
         ]
     lines += [
         "Success: rotation error and translation error both below the dataset's tolerance, against the "
-        "ground truth of the displaced pair. A method that raised or crashed counts as a failure (180°, "
+        "ground truth, in the frame of the source before its displacement (the estimate composed with the "
+        "displacement, against the pair's own truth; the displacement moves the source's origin by up to "
+        "half its extent, some 100 m on KITTI, where a rotation error of 0.35° alone moves a point by the "
+        "0.6 m tolerance). A method that raised or crashed counts as a failure (180°, "
         "infinite translation error) in every statistic. *Recall* is successes over runs; errors are "
         "medians and 90th percentiles over all runs; times are medians over the runs that returned, in "
         "seconds of wall clock from the numpy arrays to the result (reading excluded, features included); "
@@ -384,8 +387,11 @@ def _registration_setup(suite: SuiteResult, res: BenchResult) -> list[str]:
         "translation up to half the source's extent: `registration.pairs.displaced` with "
         f"`numpy.random.default_rng([{o.seed}, crc32(pair name)])`); every method gets the same moved source "
         f"and target, and trial *k* runs every method with seed {o.seed} + *k*. The peers run at the voxel "
-        "size scanreg chooses (`choose_voxel_size`), with scanreg's feature radii, thresholds and iteration "
-        "limits in voxel units; KISS-Matcher runs in a worker process (a crash there is a failed run).",
+        "size scanreg chooses (`choose_voxel_size`, outside their clocks), with scanreg's feature radii, "
+        "thresholds and iteration limits in voxel units; scanreg's own pipeline matches at 2.5 voxels "
+        "first (its coarse scale, which validates most runs) and at the voxel size only when that fails, so "
+        "its features are computed on fewer points than the peers'. KISS-Matcher runs in a worker process "
+        "(a crash there is a failed run).",
     ]
     if suite.name == "synthetic":
         text += [
