@@ -5,10 +5,13 @@ Bad input or usage: one line on stderr, exit code 2, no traceback.
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import json
+import os
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -17,7 +20,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from .errors import NoConsensusError, ScanregError
+from .errors import InvalidInputError, NoConsensusError, ScanregError
 
 app = typer.Typer(
     name="scanreg",
@@ -34,15 +37,56 @@ RerunUrl = Annotated[str | None, typer.Option(
     "--rerun-connect", help="Stream every stage to a rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy.")]
 
 
-def _visualizer(save: Path | None, connect: str | None, layout: str = "registration") -> Any:
-    """The rerun visualiser the options ask for, or None."""
-    if save is None and connect is None:
-        return None
-    from .visualize import rerun_visualizer
-
+def _check_rerun(save: Path | None, connect: str | None) -> None:
+    """Refuse, before any work, a rerun sink that cannot be used: both options given, a folder or
+    a missing folder for ``--rerun``, a malformed or unreachable ``--rerun-connect`` URL."""
     if save is not None and connect is not None:
         raise typer.BadParameter("give one of --rerun FILE and --rerun-connect URL")
-    return rerun_visualizer(save=save, connect=connect, layout=layout)
+    if save is not None:
+        if save.is_dir():
+            msg = f"--rerun {save} is a folder; give a file for the recording (.rrd)"
+            raise InvalidInputError(msg)
+        if not save.parent.is_dir():
+            msg = f"--rerun {save}: folder {save.parent} does not exist"
+            raise InvalidInputError(msg)
+        if not os.access(save if save.exists() else save.parent, os.W_OK):
+            msg = f"--rerun {save}: permission denied"
+            raise InvalidInputError(msg)
+    if connect is not None:
+        from .visualize import check_viewer_url
+
+        check_viewer_url(connect, "--rerun-connect")
+
+
+@contextlib.contextmanager
+def _recording(save: Path | None, connect: str | None, layout: str = "registration") -> Iterator[Any]:
+    """The rerun visualiser the options ask for (None without either), closed on leaving; rerun's
+    own failures (a file it cannot create, a viewer it cannot reach) become
+    :class:`InvalidInputError` naming the file or the URL. Call :func:`_check_rerun` first."""
+    if save is None and connect is None:
+        yield None
+        return
+    # rerun's Rust logger would print lines of its own beside the one error line (RUST_LOG=warn shows them)
+    os.environ.setdefault("RUST_LOG", "off")
+    from .visualize import rerun_visualizer
+
+    sink = f"--rerun {save}" if save is not None else f"--rerun-connect {connect}"
+    try:
+        vis = rerun_visualizer(save=save, connect=connect, layout=layout)
+    except RuntimeError as exc:
+        msg = f"{sink}: {_line(exc)}"
+        raise InvalidInputError(msg) from None
+    try:
+        yield vis
+    except BaseException:
+        with contextlib.suppress(RuntimeError):  # the error in flight is the one to report
+            vis.close()
+        raise
+    try:
+        vis.close()
+    except RuntimeError as exc:
+        msg = f"{sink}: the recording failed ({_line(exc)})"
+        raise InvalidInputError(msg) from None
 
 
 class ModelName(str, enum.Enum):
@@ -95,17 +139,15 @@ def fit(
 
     if threshold is None and method is not MethodName.lmeds:
         raise typer.BadParameter(f"--threshold is required with --method {method.value}")
+    _check_rerun(rerun, rerun_connect)
     pts = read_points(file)
     warmup()  # load the compiled kernels first, so that the time reported is the fit's
     fn = {"plane": fitting.fit_plane, "line": fitting.fit_line, "sphere": fitting.fit_sphere}[model.value]
-    vis = _visualizer(rerun, rerun_connect, layout="fit")
-    res = fn(pts, threshold, method=method.value, confidence=confidence, max_iterations=max_iterations,
-             seed=seed)
-    if vis is not None:
-        try:
+    with _recording(rerun, rerun_connect, layout="fit") as vis:
+        res = fn(pts, threshold, method=method.value, confidence=confidence, max_iterations=max_iterations,
+                 seed=seed)
+        if vis is not None:
             vis.model_fit(model.value, pts, res)
-        finally:
-            vis.close()
     if as_json:
         out = {"model_type": model.value, "model": _jsonable(res.model), "num_points": int(pts.shape[0])}
         out.update(res.summary())
@@ -128,14 +170,17 @@ def align(
     voxel_size: Annotated[float | None, typer.Option(help="Voxel size in scan units (default: chosen from the scans).")] = None,
     seed: Annotated[int, typer.Option(help="Random seed (reproducible runs).")] = 0,
     init: Annotated[Path | None, typer.Option(help="Initial guess of T_target_source, a 4x4 text matrix.")] = None,
-    out: Annotated[Path | None, typer.Option(help="Write the 4x4 result here.")] = None,
+    out: Annotated[Path | None, typer.Option(
+        help="Write the 4x4 result here, only when it is trusted (exit code 0); otherwise the file is left as it was.",
+    )] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
     rerun: RerunFile = None,
     rerun_connect: RerunUrl = None,
 ) -> None:
     """Find the rigid transform that maps SOURCE into the frame of TARGET.
 
-    Exit code 0: a trustworthy alignment; 3: the registration ran but found none; 2: bad input.
+    Exit code 0: a trustworthy alignment; 3: the registration ran but found none (--out is then
+    not written; --json still prints the untrusted result); 2: bad input.
     """
     from .io import read_points
     from .pipeline import RegistrationConfig, register
@@ -143,17 +188,16 @@ def align(
     from .robust import warmup
 
     cfg = RegistrationConfig(voxel_size=voxel_size, seed=seed)
+    _check_rerun(rerun, rerun_connect)
+    if out is not None:
+        _check_out(out, source, target)
     t_init = read_pose(init) if init is not None else None
     src = read_points(source)
     tgt = read_points(target)
     warmup()
-    vis = _visualizer(rerun, rerun_connect)
-    try:
+    with _recording(rerun, rerun_connect) as vis:
         res = register(src, tgt, cfg, init=t_init, visualizer=vis)
-    finally:
-        if vis is not None:
-            vis.close()
-    if out is not None:
+    if out is not None and res.success:  # an untrusted matrix never replaces what the file held
         write_pose(out, res.transformation)
     if as_json:
         typer.echo(json.dumps(res.to_json()))
@@ -171,6 +215,17 @@ def align(
         raise typer.Exit(EXIT_NO_RESULT)
 
 
+def _check_out(out: Path, *scans: Path) -> None:
+    """Refuse an ``--out`` that is a folder or one of the input ``scans``."""
+    if out.is_dir():
+        msg = f"--out {out} is a folder; give a file for the 4x4 result"
+        raise InvalidInputError(msg)
+    for scan in scans:
+        if out.exists() and scan.exists() and os.path.samefile(out, scan):
+            msg = f"--out {out} is the scan {scan}: writing the result would destroy it"
+            raise InvalidInputError(msg)
+
+
 @app.command()
 def demo(
     seed: Annotated[int, typer.Option(help="Seed of the simulated scenes and displacements.")] = 7,
@@ -184,11 +239,12 @@ def demo(
     rigid motion (any rotation), are registered, and so are two scans of a furnished room. Each
     result is printed next to the truth. ``--rerun`` records the street registration."""
     from . import fitting
-    from .pairs import displaced
+    from .pairs import displaced, pose_errors
     from .pipeline import RegistrationConfig, register
     from .robust import warmup
     from .simulator import simulated_pair
 
+    _check_rerun(rerun, rerun_connect)
     console = Console()
     t0 = time.perf_counter()
     compile_s = warmup()
@@ -196,9 +252,8 @@ def demo(
     table = Table(title="registration of simulated scans, source moved by a random rigid motion")
     for col in ("scene", "points", "start rot.", "trusted", "rot. error", "trans. error", "fitness", "time"):
         table.add_column(col)
-    vis = _visualizer(rerun, rerun_connect)
     simulated: list[str] = []
-    try:
+    with _recording(rerun, rerun_connect) as vis:
         for i, (label, env, baseline, noise) in enumerate((("street, 10 m apart", "outdoor", 10.0, 0.02),
                                                            ("room, 1 m apart", "indoor", 1.0, 0.005))):
             t_sim = time.perf_counter()
@@ -206,20 +261,17 @@ def demo(
             t_sim = time.perf_counter() - t_sim
             moved, t_true = displaced(pair, np.random.default_rng(seed + i))
             reg = register(moved, pair.target, RegistrationConfig(seed=seed), visualizer=vis if i == 0 else None)
-            err = np.linalg.inv(t_true) @ np.asarray(reg.transformation)
-            r_err = _angle_deg(err[:3, :3])
+            # judged in the scan's own frame: the displacement moved its origin far off
+            r_err, t_err = pose_errors(np.asarray(reg.transformation), t_true, pair.T_target_source)
             start = _angle_deg((t_true @ np.linalg.inv(pair.T_target_source))[:3, :3])
             unit = "m" if env == "outdoor" else "cm"
-            t_err = float(np.linalg.norm(err[:3, 3])) * (1.0 if env == "outdoor" else 100.0)
+            t_err *= 1.0 if env == "outdoor" else 100.0
             table.add_row(label, f"{moved.shape[0] // 1000}k / {pair.target.shape[0] // 1000}k", f"{start:.0f} deg",
                           "yes" if reg.success else "[red]no[/red]", f"{r_err:.3f} deg", f"{t_err:.3f} {unit}",
                           f"{reg.fitness:.2f}", f"{reg.timings['total'] * 1e3:.0f} ms")
             simulated.append(f"{label}: {t_sim:.1f} s")
             if i == 0:
                 street = pair
-    finally:
-        if vis is not None:
-            vis.close()
     console.print(table)
     console.print(f"[dim]scans simulated (Open3D ray casting): {'; '.join(simulated)}[/dim]")
     ground = fitting.fit_plane(street.target, 0.1, seed=seed)

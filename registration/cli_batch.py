@@ -17,6 +17,12 @@ pair's place in the pairs file, from 0): ``id``, ``source``, ``target``, ``init`
 ``{"code", "message"}`` (the service's error codes, ``bad_input``, ``no_consensus``, ``timeout``
 or ``internal``). A rich progress bar runs on stderr.
 
+The lines go first to a hidden ``.<name>.<random>.partial`` file beside the results file, which
+replaces it (``os.replace``) once every pair has run: until then the results file keeps what it
+held. An interrupted run (SIGINT, SIGTERM) leaves it so and keeps the partial file, named in
+the one line on stderr (exit code 130 or 143). A results file that is the pairs file or one of
+the files it lists is refused.
+
 With ``--connect`` the pairs go to the service through :class:`service.client.RegistrationClient`,
 spread over its live instances, with two requests per live worker in flight (a pair answered
 ``busy`` is sent again until its ``--timeout`` runs out). Without, they are registered here, in
@@ -29,19 +35,24 @@ line on stderr).
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import csv
 import json
 import logging
+import math
+import os
+import signal
+import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any
+from typing import IO, Annotated, Any
 
 import typer
 
-from .errors import InvalidInputError, NoConsensusError
+from .errors import InvalidInputError, NoConsensusError, ScanregError
 
 __all__ = ["BatchPair", "batch", "read_pairs"]
 
@@ -75,10 +86,22 @@ class BatchPair:
 # the pairs file
 
 
+def _csv_records(path: Path, text: str) -> Iterator[tuple[int, list[str]]]:
+    """The line number and the cells of each CSV record; :class:`InvalidInputError` for a line
+    the csv module refuses (e.g. a field over its size limit)."""
+    reader = csv.reader(text.splitlines())
+    try:
+        for cells in reader:
+            yield reader.line_num, cells
+    except csv.Error as exc:
+        msg = f"{path}:{reader.line_num}: not a CSV row ({exc})"
+        raise InvalidInputError(msg) from None
+
+
 def _csv_rows(path: Path, text: str) -> Iterator[tuple[str, dict[str, str]]]:
     header: tuple[str, ...] | None = None
     first = True
-    for lineno, cells in enumerate(csv.reader(text.splitlines()), start=1):
+    for lineno, cells in _csv_records(path, text):
         cells = [c.strip() for c in cells]
         if not any(cells) or cells[0].startswith("#"):
             continue
@@ -110,6 +133,9 @@ def _json_rows(path: Path, text: str) -> Iterator[tuple[str, dict[str, str]]]:
             doc = json.loads(line)
         except ValueError as exc:
             msg = f"{where}: not a JSON object ({exc})"
+            raise InvalidInputError(msg) from None
+        except RecursionError:
+            msg = f"{where}: not a JSON object (nested too deeply)"
             raise InvalidInputError(msg) from None
         if not isinstance(doc, dict):
             msg = f"{where}: each line must be a JSON object, got {type(doc).__name__}"
@@ -263,6 +289,10 @@ class _Tally:
     def add(self, record: dict[str, Any]) -> None:
         self.counts[record["status"]] += 1
 
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
     def line(self) -> str:
         c = self.counts
         return f"{c['trusted']} trusted, {c['untrusted']} untrusted, {c['failed']} failed"
@@ -282,7 +312,8 @@ def _run_all(pairs: list[BatchPair], submit: Callable[[BatchPair], cf.Future[dic
 
 def batch(
     pairs_file: Annotated[Path, typer.Argument(help="Pairs: CSV or JSON lines of source, target[, init, id].")],
-    out: Annotated[Path, typer.Option("--out", help="Results, one JSON line per pair.")],
+    out: Annotated[Path, typer.Option("--out", help="Results, one JSON line per pair (replaced when every pair "
+                                                    "has run; an interrupted run leaves it as it was).")],
     connect: Annotated[list[str] | None, typer.Option("--connect", help="Use the service at this endpoint (repeatable), e.g. a zenoh router.")] = None,
     prefix: Annotated[str, typer.Option(help="Key prefix of the service.")] = "scanreg",
     workers_local: Annotated[int, typer.Option("--workers-local", help="Without --connect: processes registering here.")] = 1,
@@ -302,42 +333,166 @@ def batch(
 
     from .pipeline import RegistrationConfig
 
-    if not timeout > 0:
-        raise typer.BadParameter(f"--timeout must be positive, got {timeout}")
+    if not (math.isfinite(timeout) and timeout > 0):
+        raise typer.BadParameter(f"--timeout must be positive and finite, got {timeout}")
     if workers_local < 1:
         raise typer.BadParameter(f"--workers-local must be at least 1, got {workers_local}")
     if connect and workers_local != 1:
         raise typer.BadParameter("--workers-local is for registering here; with --connect the service's workers run")
     pairs = read_pairs(pairs_file)
-    if out.exists() and out.is_dir():
-        raise InvalidInputError(f"--out {out} is a folder; give a file for the results")
+    _check_out(out, pairs_file, pairs)
     config = RegistrationConfig(voxel_size=voxel_size, seed=seed)
     console = Console(stderr=True)
     bar = Progress(TextColumn("[bold]batch"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                    TimeRemainingColumn(), TextColumn("{task.description}"), console=console)
     tally = _Tally()
     lock = threading.Lock()
-    client = _client(tuple(connect), prefix, timeout) if connect else None
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with out.open("w", encoding="utf-8") as sink, bar:
-        task = bar.add_task("starting", total=len(pairs))
+    dest = Path(os.path.realpath(out))  # through a symbolic link: replace what it points to
+    partial, sink = _open_partial(out, dest)
+    try:
+        with _signals_interrupt():
+            client = _client(tuple(connect), prefix, timeout) if connect else None
+            bar.start()
+            task = bar.add_task("starting", total=len(pairs))
 
-        def emit(record: dict[str, Any]) -> None:
-            with lock:
-                sink.write(json.dumps(record, allow_nan=False, default=_plain) + "\n")
-                sink.flush()
-                tally.add(record)
-                bar.update(task, advance=1, description=tally.line())
+            def emit(record: dict[str, Any]) -> None:
+                with lock:
+                    sink.write(json.dumps(record, allow_nan=False, default=_plain) + "\n")
+                    sink.flush()
+                    tally.add(record)
+                    bar.update(task, advance=1, description=tally.line())
 
-        if client is not None:
-            with client:
-                _through_service(pairs, client, config, timeout, emit, bar, task)
-        else:
-            _in_process(pairs, config.model_copy(update={"global_": config.global_.model_copy(
-                update={"time_budget": 0.5 * timeout})}), workers_local, emit, bar, task)
+            if client is not None:
+                with client:
+                    _through_service(pairs, client, config, timeout, emit, bar, task)
+            else:
+                _in_process(pairs, config.model_copy(update={"global_": config.global_.model_copy(
+                    update={"time_budget": 0.5 * timeout})}), workers_local, emit, bar, task)
+            sink.close()
+    except _Interrupted as exc:
+        kept = _abandon(bar, sink, partial, tally.total)
+        name = signal.Signals(exc.signum).name
+        where = f"the results so far are in {partial}" if kept else "no pair had finished"
+        typer.echo(f"scanreg: interrupted ({name}) after {tally.total} of {len(pairs)} pairs: "
+                   f"{out} left as it was; {where}", err=True)
+        raise typer.Exit(128 + exc.signum) from None
+    except (OSError, ScanregError) as exc:
+        kept = _abandon(bar, sink, partial, tally.total)
+        if not kept:
+            raise
+        msg = f"{' '.join(str(exc).split())}; {out} left as it was, the results so far are in {partial}"
+        raise (OSError(msg) if isinstance(exc, OSError) else ScanregError(msg)) from None
+    except BaseException:
+        _abandon(bar, sink, partial, tally.total)
+        raise
+    try:
+        os.replace(partial, dest)
+    except OSError as exc:
+        _wipe(bar)
+        msg = f"--out {out}: cannot replace it ({exc.strerror or exc}); the results are in {partial}"
+        raise InvalidInputError(msg) from None
+    bar.stop()
     typer.echo(f"{len(pairs)} pairs: {tally.line()}; wrote {out}")
     if tally.counts["trusted"] != len(pairs):
         raise typer.Exit(EXIT_NO_RESULT)
+
+
+def _check_out(out: Path, pairs_file: Path, pairs: list[BatchPair]) -> None:
+    """Refuse a results file that is a folder, that cannot be written, or that is the pairs file
+    or one of the files it lists (the run would replace it)."""
+    if out.is_dir():
+        msg = f"--out {out} is a folder; give a file for the results"
+        raise InvalidInputError(msg)
+    try:
+        st = out.stat()
+    except OSError:
+        return  # nothing there yet
+    if not os.access(out, os.W_OK):
+        msg = f"--out {out} is not writable"
+        raise InvalidInputError(msg)
+    inputs: dict[Path, str] = {pairs_file: "the pairs file"}
+    for pair in pairs:
+        for kind, path in (("source", pair.source), ("target", pair.target), ("init", pair.init)):
+            if path is not None:
+                inputs.setdefault(path, f"the {kind} of pair {pair.id}")
+    for path, what in inputs.items():
+        try:
+            other = path.stat()
+        except OSError:
+            continue
+        if (other.st_dev, other.st_ino) == (st.st_dev, st.st_ino):
+            msg = f"--out {out} is {what} ({path}): writing the results would destroy it"
+            raise InvalidInputError(msg)
+
+
+def _open_partial(out: Path, dest: Path) -> tuple[Path, IO[str]]:
+    """A new hidden file beside ``dest`` for the results as they come, with the permissions
+    ``dest`` has (or a new file would get)."""
+    try:
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        fd, name = tempfile.mkstemp(dir=dest.parent, prefix=f".{dest.name}.", suffix=".partial")
+    except OSError as exc:
+        msg = f"--out {out}: cannot write the results there ({exc.strerror or exc})"
+        raise InvalidInputError(msg) from None
+    try:
+        try:
+            mode = dest.stat().st_mode & 0o7777
+        except OSError:
+            umask = os.umask(0)
+            os.umask(umask)
+            mode = 0o666 & ~umask
+        os.fchmod(fd, mode)
+        return Path(name), os.fdopen(fd, "w", encoding="utf-8")
+    except BaseException:
+        os.close(fd)
+        Path(name).unlink(missing_ok=True)
+        raise
+
+
+def _wipe(bar: Any) -> None:
+    """Stop the progress bar and clear it (off a terminal: never print it), so that the error
+    line stands alone."""
+    bar.live.transient = True
+    bar.live.stop()  # not bar.stop(), which ends with a blank line off a terminal
+
+
+def _abandon(bar: Any, sink: IO[str], partial: Path, records: int) -> bool:
+    """End a run that did not complete: the bar wiped, the partial file closed, and kept only if
+    it holds a result. Whether it was kept."""
+    _wipe(bar)
+    with contextlib.suppress(OSError):
+        sink.close()
+    if records:
+        return True
+    partial.unlink(missing_ok=True)
+    return False
+
+
+class _Interrupted(BaseException):
+    """SIGINT or SIGTERM while the pairs run."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum
+
+
+@contextlib.contextmanager
+def _signals_interrupt() -> Iterator[None]:
+    """SIGINT and SIGTERM raise :class:`_Interrupted` in the main thread (elsewhere signals cannot
+    be handled: nothing changes)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        raise _Interrupted(signum)
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
 
 
 def _plain(value: Any) -> Any:

@@ -8,6 +8,9 @@ and failed downloads raise :class:`~registration.errors.ScanregError` subclasses
 from __future__ import annotations
 
 import json
+import math
+import os
+import urllib.parse
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -26,6 +29,7 @@ from rich.progress import (
 from rich.table import Table
 
 from .data.catalogue import DatasetManifest, FileEntry, get_dataset, list_datasets
+from .errors import InvalidInputError
 
 __all__ = ["datasets_app"]
 
@@ -110,22 +114,57 @@ def fetch_command(
     keep_archives: Annotated[bool, typer.Option(help="Keep archives after unpacking them.")] = False,
 ) -> None:
     """Download dataset NAME into the cache (resuming partial downloads) and print its folder."""
-    from .data.fetch import fetch
+    from .data.fetch import MIRROR_ENV, fetch
 
+    if not (math.isfinite(timeout) and timeout > 0):
+        msg = f"--timeout must be positive and finite, got {timeout}"
+        raise InvalidInputError(msg)
+    if mirror is not None:
+        _check_mirror(mirror, "--mirror")
+    elif os.environ.get(MIRROR_ENV):
+        _check_mirror(os.environ[MIRROR_ENV], f"${MIRROR_ENV}")
     manifest = get_dataset(name)
     stderr = Console(stderr=True)
     columns = (TextColumn("{task.description}"), BarColumn(), DownloadColumn(), TransferSpeedColumn(),
                TimeRemainingColumn())
-    with Progress(*columns, console=stderr, transient=False) as bar:
-        task: list[TaskID] = []
+    bar = Progress(*columns, console=stderr, transient=False)
+    task: list[TaskID] = []
 
-        def on_file(entry: FileEntry, index: int, count: int) -> None:
-            task.append(bar.add_task(escape(f"[{index + 1}/{count}] {entry.path}"), total=entry.size))
+    def on_file(entry: FileEntry, index: int, count: int) -> None:
+        if not bar.live.is_started:  # drawn from the first file on: bad options print their error alone
+            bar.start()
+        task.append(bar.add_task(escape(f"[{index + 1}/{count}] {entry.path}"), total=entry.size))
 
-        def progress(done: int, total: int | None) -> None:
-            if task:
-                bar.update(task[-1], completed=done, total=total)
+    def progress(done: int, total: int | None) -> None:
+        if task:
+            bar.update(task[-1], completed=done, total=total)
 
+    try:
         folder = fetch(manifest, root, progress=progress, on_file=on_file, timeout=timeout, retries=retries,
                        mirror=mirror, only=only or None, keep_archives=keep_archives)
+    except BaseException:
+        bar.live.transient = True  # wiped (and never printed off a terminal): the error line stands alone
+        bar.live.stop()  # not bar.stop(), which ends with a blank line off a terminal
+        raise
+    if bar.live.is_started:
+        bar.stop()
     typer.echo(str(folder))
+
+
+def _check_mirror(url: str, option: str) -> None:
+    """Refuse a mirror base URL that fetching cannot use: unparsable, not http, https or file."""
+    if not url:
+        return  # empty: the upstream addresses
+    try:
+        parts = urllib.parse.urlsplit(url)
+        parts.port  # noqa: B018 - parses the port: ValueError for a bad one
+    except ValueError as exc:
+        msg = f"{option} {url!r} is not a URL ({exc})"
+        raise InvalidInputError(msg) from None
+    scheme = parts.scheme.lower()
+    if scheme not in ("http", "https", "file"):
+        msg = f"{option} {url!r} must be an http://, https:// or file:// URL"
+        raise InvalidInputError(msg)
+    if scheme != "file" and not parts.hostname:
+        msg = f"{option} {url!r} names no host"
+        raise InvalidInputError(msg)

@@ -8,6 +8,7 @@ range scans. The dataset catalogue and loaders of the datasets issue build on th
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,7 +18,7 @@ from .errors import InvalidInputError
 from .io import read_points
 from .poses import read_pose
 
-__all__ = ["Pair", "SHARED_PAIRS", "load_shared_pair", "random_motion", "displaced"]
+__all__ = ["Pair", "SHARED_PAIRS", "load_shared_pair", "random_motion", "displaced", "pose_errors"]
 
 
 @dataclass(frozen=True)
@@ -94,3 +95,27 @@ def displaced(pair: Pair, rng: np.random.Generator) -> tuple[np.ndarray, np.ndar
     d = random_motion(rng, 0.5 * extent)
     moved = pair.source @ d[:3, :3].T + d[:3, 3]
     return moved, pair.T_target_source @ np.linalg.inv(d)
+
+
+def pose_errors(t_est: np.ndarray, t_true: np.ndarray,
+                original: np.ndarray | None = None) -> tuple[float, float]:
+    """Rotation error (degrees) and translation error (scan units) of a 4x4 estimate; a
+    non-finite or malformed estimate counts as 180 degrees and an infinite error.
+
+    With ``original``, the truth of the pair before :func:`registration.pairs.displaced` moved
+    its source by ``D`` (``t_true = original @ inv(D)``), the estimate is judged in the
+    source's own frame, as ``t_est @ D`` against ``original``: the error of the registration,
+    not of where ``D`` put the source's origin (by up to half the scan's extent, some 100 m on
+    KITTI, where a rotation error of 0.35 deg alone moves a point by the 0.6 m tolerance). The
+    rotation error is the same either way.
+    """
+    t_est = np.asarray(t_est, dtype=np.float64)
+    if t_est.shape != (4, 4) or not np.isfinite(t_est).all():
+        return 180.0, math.inf
+    if original is not None:
+        d = np.linalg.solve(np.asarray(t_true, dtype=np.float64), np.asarray(original, dtype=np.float64))
+        t_est, t_true = t_est @ d, original
+    r = t_est[:3, :3] @ np.asarray(t_true)[:3, :3].T
+    c = (float(np.trace(r)) - 1.0) / 2.0
+    rot = math.degrees(math.acos(max(-1.0, min(1.0, c))))
+    return rot, float(np.linalg.norm(t_est[:3, 3] - np.asarray(t_true)[:3, 3]))

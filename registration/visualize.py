@@ -40,7 +40,7 @@ from numpy.typing import NDArray
 
 from .errors import InvalidInputError
 
-__all__ = ["Visualizer", "RerunVisualizer", "rerun_visualizer", "IcpCallback"]
+__all__ = ["Visualizer", "RerunVisualizer", "rerun_visualizer", "check_viewer_url", "IcpCallback"]
 
 log = logging.getLogger(__name__)
 
@@ -362,6 +362,34 @@ class RerunVisualizer(Visualizer):
     def close(self) -> None:
         self.recording.flush()
         self.recording.disconnect()
+
+
+def check_viewer_url(url: str, what: str = "connect", *, timeout: float = 2.0) -> None:
+    """Raise :class:`InvalidInputError` for a rerun viewer URL that is malformed or where nothing
+    listens (a TCP connection within ``timeout`` seconds, when the URL gives a port): rerun
+    itself keeps retrying for 7 s, then fails the recording. Something listening that is not a
+    viewer passes; rerun may then wait on it when the recording ends."""
+    import socket
+    import urllib.parse
+
+    if not url.startswith(("rerun+http://", "rerun+https://", "rerun://")):
+        msg = f"{what} must look like rerun+http://127.0.0.1:9876/proxy, got {url!r}"
+        raise InvalidInputError(msg)
+    try:
+        parts = urllib.parse.urlsplit(url.removeprefix("rerun+"))
+        host, port = parts.hostname, parts.port
+    except ValueError as exc:
+        msg = f"{what} {url}: not a URL ({exc})"
+        raise InvalidInputError(msg) from None
+    if not host:
+        msg = f"{what} {url}: no host in the URL"
+        raise InvalidInputError(msg)
+    if port is not None:  # without one, rerun picks it: the recording's own errors tell
+        try:
+            socket.create_connection((host, port), timeout=timeout).close()
+        except OSError as exc:
+            msg = f"{what} {url}: no rerun viewer answers there ({exc.strerror or exc})"
+            raise InvalidInputError(msg) from None
 
 
 def rerun_visualizer(*, save: str | Path | None = None, connect: str | None = None,

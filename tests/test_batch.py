@@ -4,6 +4,11 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -35,6 +40,11 @@ def scans(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, np.ndarray]:
     (d / "broken.ply").write_text("ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\nend_header\n1\n")
     write_pose(d / "guess.txt", t_true)
     return d, t_true
+
+
+def _partials(folder: Path) -> list[Path]:
+    """The results files of runs that did not complete, in ``folder``."""
+    return sorted(folder.glob(".*.partial"))
 
 
 def _records(path: Path) -> dict[str, dict[str, Any]]:
@@ -70,6 +80,9 @@ def test_pairs_files_csv_with_and_without_header_and_json_lines(scans: tuple[Pat
     ("p.jsonl", '["src.npy", "tgt.npy"]\n', r"p\.jsonl:1: each line must be a JSON object, got list"),
     ("p.jsonl", '{"source": "src.npy", "target": 3}\n', r"p\.jsonl:1: target must be a path \(a string\), got 3"),
     ("p.jsonl", "{oops\n", r"p\.jsonl:1: not a JSON object"),
+    ("p.jsonl", "[" * 100_000 + "\n", r"p\.jsonl:1: not a JSON object \(nested too deeply\)"),
+    ("p.csv", "src.npy,tgt.npy\nsrc.npy," + "x" * 200_000 + "\n",
+     r"p\.csv:2: not a CSV row \(field larger than field limit \(131072\)\)"),
 ])
 def test_bad_pairs_files_exit_2_with_one_line(scans: tuple[Path, np.ndarray], capsys: pytest.CaptureFixture[str],
                                               name: str, text: str, pattern: str) -> None:
@@ -82,13 +95,15 @@ def test_bad_pairs_files_exit_2_with_one_line(scans: tuple[Path, np.ndarray], ca
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and err.startswith("scanreg: error: "), err
     assert re.search(pattern, err), err
-    assert not out.exists()
+    assert not out.exists() and not _partials(d)
 
 
 def test_bad_options_exit_2(scans: tuple[Path, np.ndarray], capsys: pytest.CaptureFixture[str]) -> None:
     d, _ = scans
     (d / "one.csv").write_text("src.npy,tgt.npy\n")
     for args, says in ((["--timeout", "0"], "--timeout must be positive"),
+                       (["--timeout", "inf"], "--timeout must be positive and finite, got inf"),
+                       (["--timeout", "nan"], "--timeout must be positive and finite, got nan"),
                        (["--workers-local", "0"], "--workers-local must be at least 1"),
                        (["--workers-local", "2", "--connect", "tcp/127.0.0.1:1"], "--workers-local is for")):
         assert main(["batch", str(d / "one.csv"), "--out", str(d / "x.jsonl"), *args]) == 2
@@ -115,6 +130,10 @@ def test_in_process_trusted_untrusted_and_failed(scans: tuple[Path, np.ndarray],
     assert noise["status"] == "untrusted" and noise["success"] is False and noise["failure"]
     assert broken["status"] == "failed" and broken["error"]["code"] == "bad_input"
     assert "broken.ply" in broken["error"]["message"] and "transformation" not in broken
+    umask = os.umask(0)
+    os.umask(umask)
+    assert out.stat().st_mode & 0o777 == 0o666 & ~umask  # as a file opened for writing would have
+    assert not _partials(d)
 
 
 def test_two_local_processes(scans: tuple[Path, np.ndarray], capsys: pytest.CaptureFixture[str]) -> None:
@@ -165,4 +184,85 @@ def test_no_service_is_exit_2(scans: tuple[Path, np.ndarray], service: Any, caps
                  "--prefix", "nobody", "--timeout", "5"]) == 2
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and "nothing answers nobody/health" in err, err
-    assert not out.exists()
+    assert not out.exists() and not _partials(d)
+
+
+# ---------------------------------------------------------------------------------------------
+# the results file: never one of the inputs, replaced only by a complete run
+
+
+def test_out_that_is_an_input_is_refused(scans: tuple[Path, np.ndarray], tmp_path: Path,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    d, _ = scans
+    for name in ("src.npy", "tgt.npy", "guess.txt"):
+        (tmp_path / name).write_bytes((d / name).read_bytes())
+    pairs = tmp_path / "p.csv"
+    pairs.write_text("src.npy,tgt.npy,guess.txt,a\n")
+    (tmp_path / "link.jsonl").symlink_to(pairs)
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    for out, says in ((pairs, "is the pairs file"), (tmp_path / "link.jsonl", "is the pairs file"),
+                      (tmp_path / "src.npy", "is the source of pair a"),
+                      (tmp_path / "tgt.npy", "is the target of pair a"), (tmp_path / "guess.txt", "is the init of pair a")):
+        assert main(["batch", str(pairs), "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert len(err.strip().splitlines()) == 1 and says in err and "would destroy it" in err, err
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
+
+
+def test_an_unwritable_out_names_the_path(scans: tuple[Path, np.ndarray], capsys: pytest.CaptureFixture[str]) -> None:
+    d, _ = scans
+    if not Path("/proc/version").is_file():
+        pytest.skip("no /proc/version")
+    (d / "one.csv").write_text("src.npy,tgt.npy\n")
+    assert main(["batch", str(d / "one.csv"), "--out", "/proc/version"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "--out /proc/version" in err, err
+
+
+def test_a_failed_replace_keeps_the_results(scans: tuple[Path, np.ndarray], tmp_path: Path,
+                                            monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    d, _ = scans
+    (tmp_path / "one.csv").write_text(f"{d / 'src.npy'},{d / 'tgt.npy'}\n")
+    out = tmp_path / "r.jsonl"
+    out.write_text("old\n")
+
+    def refuse(src: object, dst: object) -> None:
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(os, "replace", refuse)
+    assert main(["batch", str(tmp_path / "one.csv"), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    [partial] = _partials(tmp_path)
+    assert err == [f"scanreg: error: --out {out}: cannot replace it (Permission denied); the results are in {partial}"]
+    assert out.read_text() == "old\n" and json.loads(partial.read_text())["status"] == "trusted"
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_an_interrupted_run_leaves_out_as_it_was(scans: tuple[Path, np.ndarray], tmp_path: Path,
+                                                 sig: signal.Signals) -> None:
+    """The results so far stay in the partial file, which the one line on stderr names."""
+    d, _ = scans
+    (tmp_path / "many.csv").write_text(f"{d / 'src.npy'},{d / 'tgt.npy'}\n" * 500)
+    out = tmp_path / "r.jsonl"
+    out.write_text("old\n")
+    proc = subprocess.Popen([sys.executable, "-c", "from registration.cli import run; run()", "batch",
+                             str(tmp_path / "many.csv"), "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL)
+    try:
+        t_end = time.monotonic() + 120
+        while time.monotonic() < t_end and proc.poll() is None and out.read_text() == "old\n":
+            if any(p.stat().st_size for p in _partials(tmp_path)):  # a pair has finished
+                break
+            time.sleep(0.05)
+        proc.send_signal(sig)
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert out.read_text() == "old\n"
+    [partial] = _partials(tmp_path)
+    lines = partial.read_text().splitlines()
+    assert lines and all(json.loads(line)["status"] == "trusted" for line in lines)
+    assert proc.returncode == 128 + sig, stderr
+    assert stderr.strip().splitlines() == [
+        f"scanreg: interrupted ({sig.name}) after {len(lines)} of 500 pairs: {out} left as it was; "
+        f"the results so far are in {partial}"]

@@ -237,6 +237,22 @@ def test_displacements_depend_only_on_the_seed_and_the_pair() -> None:
     assert not np.array_equal(a[0].truth, pair_cases(BenchPair("real", "d", pair), 1, seed=5)[0].truth)
 
 
+def test_charts_of_runs_that_all_raised(tmp_path: Path) -> None:
+    """A time chart without a time to show (every run raised) once failed on its log scale
+    ("Data cannot be log-scaled because all values are <= 0")."""
+    from types import SimpleNamespace
+
+    from registration.bench.report import draw_charts
+    from registration.bench.results import Run
+
+    runs = [Run(suite="real", dataset="KITTI", pair="kitti_0_1", trial=k, method="scanreg", seed=k, success=False,
+                valid=None, rotation_error_deg=None, translation_error=None, timings={}, error="RuntimeError: x")
+            for k in range(2)]
+    (tmp_path / "charts").mkdir()
+    for path in draw_charts(SimpleNamespace(runs=runs, methods=("scanreg",)), tmp_path / "charts"):  # type: ignore[arg-type]
+        assert_png(path)
+
+
 def test_missing_data_folder_skips_the_real_suite(tmp_path: Path) -> None:
     out = tmp_path / "out"
     assert (
@@ -276,6 +292,9 @@ def test_missing_data_folder_skips_the_real_suite(tmp_path: Path) -> None:
             r"unknown pair\(s\) 'kitti_0_1' for suite synthetic",
         ),
         (["--repeats", "0"], r"repeats: input should be greater than or equal to 1"),
+        # once a 7 s wait and a failed run per scanreg run, then the charts' traceback
+        (["--rerun-connect", "rerun+http://127.0.0.1:9/proxy"],
+         r"--rerun-connect rerun\+http://127.0.0.1:9/proxy: no rerun viewer answers there"),
     ],
 )
 def test_bad_options_exit_2_with_one_line(

@@ -102,3 +102,146 @@ def test_demo_runs(tmp_path: Path) -> None:
             if line.startswith("\u2502") and ("street" in line or "room," in line)]
     assert len(rows) == 2 and all(" yes " in line for line in rows), out.stdout
     assert (tmp_path / "demo.rrd").stat().st_size > 100_000
+
+
+# ---------------------------------------------------------------------------------------------
+# align: --out only for a trusted result; rerun sinks that cannot be used
+
+
+@pytest.fixture(scope="module")
+def align_scans(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, np.ndarray]:
+    """A source and a target of known ``T_target_source`` and a noise cloud; the truth."""
+    from .test_service_support import synthetic_pair
+
+    d = tmp_path_factory.mktemp("align")
+    src, tgt, t_true = synthetic_pair(3, 20_000)
+    np.save(d / "src.npy", src)
+    np.save(d / "tgt.npy", tgt)
+    np.save(d / "noise.npy", np.random.default_rng(0).normal(size=(400, 3)))
+    return d, t_true
+
+
+def _one_error_line(out: subprocess.CompletedProcess[str], says: str) -> None:
+    assert out.returncode == 2, (out.stdout, out.stderr)
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("scanreg: error: ") and says in lines[0], out.stderr
+    assert "Traceback" not in out.stderr
+
+
+def test_align_out_is_written_only_for_a_trusted_result(align_scans: tuple[Path, np.ndarray],
+                                                        tmp_path: Path) -> None:
+    from .conftest import assert_pose_close
+
+    d, t_true = align_scans
+    keep = tmp_path / "keep.txt"
+    keep.write_text("what the user had\n")
+    out = scanreg("align", str(d / "noise.npy"), str(d / "tgt.npy"), "--out", str(keep), "--json")
+    assert out.returncode == 3, out.stderr
+    doc = json.loads(out.stdout)
+    assert doc["success"] is False and np.asarray(doc["transformation"]).shape == (4, 4)  # --json still has it
+    assert keep.read_text() == "what the user had\n"
+    new = tmp_path / "new.txt"
+    assert scanreg("align", str(d / "noise.npy"), str(d / "tgt.npy"), "--out", str(new)).returncode == 3
+    assert not new.exists()
+    out = scanreg("align", str(d / "src.npy"), str(d / "tgt.npy"), "--out", str(keep))
+    assert out.returncode == 0, out.stderr
+    assert_pose_close(np.loadtxt(keep), t_true, 1.0, 0.1)
+
+
+def test_align_out_refuses_a_folder_and_the_scans(align_scans: tuple[Path, np.ndarray], tmp_path: Path) -> None:
+    d, _ = align_scans
+    _one_error_line(scanreg("align", str(d / "src.npy"), str(d / "tgt.npy"), "--out", str(tmp_path)),
+                    f"--out {tmp_path} is a folder")
+    before = (d / "tgt.npy").read_bytes()
+    _one_error_line(scanreg("align", str(d / "src.npy"), str(d / "tgt.npy"), "--out", str(d / "tgt.npy")),
+                    "would destroy it")
+    assert (d / "tgt.npy").read_bytes() == before
+
+
+def _closed_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_align_rerun_sinks_that_cannot_be_used_are_one_line(align_scans: tuple[Path, np.ndarray],
+                                                             tmp_path: Path) -> None:
+    d, _ = align_scans
+    pair = (str(d / "src.npy"), str(d / "tgt.npy"))
+    _one_error_line(scanreg("align", *pair, "--rerun", str(tmp_path)), f"--rerun {tmp_path} is a folder")
+    _one_error_line(scanreg("align", *pair, "--rerun", str(tmp_path / "no" / "x.rrd")), "does not exist")
+    url = f"rerun+http://127.0.0.1:{_closed_port()}/proxy"
+    _one_error_line(scanreg("align", *pair, "--rerun-connect", url), f"--rerun-connect {url}: no rerun viewer")
+    _one_error_line(scanreg("align", *pair, "--rerun-connect", "rerun+http://[::1/proxy"), "not a URL")
+
+
+class _FailingRecording:
+    """Stands in for rerun's visualiser: its creation or its close fails as rerun's do."""
+
+    def __init__(self, fail_on: str) -> None:
+        if fail_on == "create":
+            raise RuntimeError("Failed to create file: Is a directory (os error 21), path: x.rrd")
+
+    def model_fit(self, *args: object) -> None:
+        pass
+
+    def close(self) -> None:
+        raise RuntimeError("gRPC has been unable to connect for 7s, uri: rerun+http://127.0.0.1:1/proxy")
+
+
+@pytest.mark.parametrize("fail_on", ["create", "close"])
+def test_rerun_failures_of_its_own_are_one_line(plane_file: tuple[Path, synthetic.Synthetic], tmp_path: Path,
+                                                monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str],
+                                                fail_on: str) -> None:
+    """What the checks up front cannot see (a viewer that goes away, a file rerun cannot make)."""
+    import socket
+
+    from registration import visualize
+    from registration.cli import main
+
+    monkeypatch.setattr(visualize, "rerun_visualizer", lambda **_: _FailingRecording(fail_on))
+    args = ["fit", "plane", str(plane_file[0]), "--threshold", "0.04"]
+    if fail_on == "create":
+        args += ["--rerun", str(tmp_path / "x.rrd")]
+        assert main(args) == 2
+    else:
+        with socket.socket() as viewer:  # something listens: the check up front passes
+            viewer.bind(("127.0.0.1", 0))
+            viewer.listen()
+            url = f"rerun+http://127.0.0.1:{viewer.getsockname()[1]}/proxy"
+            assert main([*args, "--rerun-connect", url]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    sink = f"--rerun {tmp_path / 'x.rrd'}" if fail_on == "create" else f"--rerun-connect {url}"
+    assert len(err) == 1 and err[0].startswith(f"scanreg: error: {sink}: "), err
+    assert ("Failed to create file" if fail_on == "create" else "unable to connect") in err[0]
+
+
+# ---------------------------------------------------------------------------------------------
+# datasets fetch: options checked before any download, the error line alone
+
+
+@pytest.mark.parametrize(("args", "says"), [
+    (["--timeout", "nan"], "--timeout must be positive and finite, got nan"),
+    (["--timeout", "inf"], "--timeout must be positive and finite, got inf"),
+    (["--mirror", "notaurl"], "--mirror 'notaurl' must be an http://, https:// or file:// URL"),
+    (["--mirror", "http://[::1"], "--mirror 'http://[::1' is not a URL (Invalid IPv6 URL)"),
+    (["--mirror", "http://host:port/m"], "is not a URL"),
+])
+def test_fetch_bad_options_are_one_line(tmp_path: Path, args: list[str], says: str) -> None:
+    mirror = ["--mirror", f"http://127.0.0.1:{_closed_port()}/m"] if "--mirror" not in args else []
+    _one_error_line(scanreg("datasets", "fetch", "stanford", "--root", str(tmp_path), *mirror, *args), says)
+    assert not any(tmp_path.iterdir())
+
+
+def test_fetch_bad_mirror_from_the_environment(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("SCANREG_MIRROR", "notaurl")
+    _one_error_line(scanreg("datasets", "fetch", "stanford", "--root", str(tmp_path)), "$SCANREG_MIRROR 'notaurl'")
+
+
+def test_fetch_failure_prints_the_error_line_alone(tmp_path: Path) -> None:
+    """The progress bar is running when the download fails: it goes, and the error line stays."""
+    url = f"http://127.0.0.1:{_closed_port()}/m"
+    out = scanreg("datasets", "fetch", "stanford", "--root", str(tmp_path), "--mirror", url, "--retries", "0")
+    _one_error_line(out, f"{url}/stanford/")

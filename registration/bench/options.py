@@ -119,3 +119,7 @@ def check_rerun(options: BenchOptions) -> None:
     if options.rerun is not None and options.rerun.exists() and not options.rerun.is_dir():
         msg = f"--rerun {options.rerun} is a file; it must be a folder for one recording per run"
         raise InvalidInputError(msg)
+    if options.rerun_connect is not None:  # checked once, not found out by a 7 s failure per run
+        from ..visualize import check_viewer_url
+
+        check_viewer_url(options.rerun_connect, "--rerun-connect")

@@ -791,6 +791,7 @@ def draw_charts(res: BenchResult, out: Path) -> tuple[Path, Path]:
             fig.savefig(path, format="png")
             continue
         width = 0.8 / max(len(methods), 1)
+        plotted = 0
         for i, m in enumerate(methods):
             xs, ys = [], []
             for g, (suite, dataset) in enumerate(groups):
@@ -800,9 +801,10 @@ def draw_charts(res: BenchResult, out: Path) -> tuple[Path, Path]:
                     if rs
                     else math.nan
                 )
-                if math.isfinite(y):
+                if math.isfinite(y) and (what == "recall" or y > 0):  # no time of runs that all raised
                     xs.append(g - 0.4 + (i + 0.5) * width)
                     ys.append(y)
+                    plotted += what != "recall"
             bars = ax.bar(xs, ys, width=width, label=m)
             if what == "recall":
                 ax.bar_label(bars, fmt="%.0f", fontsize=6, padding=1)
@@ -811,9 +813,12 @@ def draw_charts(res: BenchResult, out: Path) -> tuple[Path, Path]:
             ax.set_ylim(0, 110)
             ax.set_ylabel("recall (% of runs within the dataset's tolerance)")
             ax.set_title("Recall per dataset")
-        else:
+        elif plotted:  # a log scale of no positive value fails ("all values are <= 0")
             ax.set_yscale("log")
             ax.set_ylabel("median total time per run (s, log scale)")
+            ax.set_title("Time per dataset")
+        else:
+            ax.set_ylabel("median total time per run (s)")
             ax.set_title("Time per dataset")
         ax.grid(axis="y", alpha=0.3)
         ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))

@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..errors import InvalidInputError
-from ..pairs import SHARED_PAIRS, Pair, displaced, load_shared_pair
+from ..pairs import SHARED_PAIRS, Pair, displaced, load_shared_pair, pose_errors
 
 if TYPE_CHECKING:
     from ..simulator import Scene
@@ -61,30 +61,6 @@ REAL_VARIANTS: dict[str, tuple[str, float, int]] = {
 SYNTHETIC_BASELINES = (1.0, 5.0, 10.0, 20.0, 30.0)  # metres between the two sensor origins
 SYNTHETIC_OVERLAPS = (1.0, 0.7, 0.5, 0.3)  # share of source points with a target point near
 SYNTHETIC_DATASET = "Simulated outdoor LiDAR"
-
-
-def pose_errors(t_est: FloatArray, t_true: FloatArray,
-                original: FloatArray | None = None) -> tuple[float, float]:
-    """Rotation error (degrees) and translation error (scan units) of a 4x4 estimate; a
-    non-finite or malformed estimate counts as 180 degrees and an infinite error.
-
-    With ``original``, the truth of the pair before :func:`registration.pairs.displaced` moved
-    its source by ``D`` (``t_true = original @ inv(D)``), the estimate is judged in the
-    source's own frame, as ``t_est @ D`` against ``original``: the error of the registration,
-    not of where ``D`` put the source's origin (by up to half the scan's extent, some 100 m on
-    KITTI, where a rotation error of 0.35 deg alone moves a point by the 0.6 m tolerance). The
-    rotation error is the same either way.
-    """
-    t_est = np.asarray(t_est, dtype=np.float64)
-    if t_est.shape != (4, 4) or not np.isfinite(t_est).all():
-        return 180.0, math.inf
-    if original is not None:
-        d = np.linalg.solve(np.asarray(t_true, dtype=np.float64), np.asarray(original, dtype=np.float64))
-        t_est, t_true = t_est @ d, original
-    r = t_est[:3, :3] @ np.asarray(t_true)[:3, :3].T
-    c = (float(np.trace(r)) - 1.0) / 2.0
-    rot = math.degrees(math.acos(max(-1.0, min(1.0, c))))
-    return rot, float(np.linalg.norm(t_est[:3, 3] - np.asarray(t_true)[:3, 3]))
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
