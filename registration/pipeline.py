@@ -51,6 +51,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 FloatArray = NDArray[np.float64]
+_INT32 = 2**31 - 1  # Open3D's and the engine's integer arguments: larger ones fail there, not here
 
 
 class PreprocessConfig(Settings):
@@ -62,8 +63,8 @@ class PreprocessConfig(Settings):
 class FeatureConfig(Settings):
     normal_radius: float = Field(2.0, gt=0)  # in voxel sizes
     fpfh_radius: float = Field(5.0, gt=0)  # in voxel sizes
-    normal_max_nn: int = Field(30, ge=3)
-    fpfh_max_nn: int = Field(100, ge=3)
+    normal_max_nn: int = Field(30, ge=3, le=1000)
+    fpfh_max_nn: int = Field(100, ge=3, le=1000)
 
 
 class MatchingConfig(Settings):
@@ -73,7 +74,7 @@ class MatchingConfig(Settings):
     mutual: bool = False
     ratio: float | None = Field(None, gt=0, le=1)
     top_k: int = Field(3, ge=1, le=10)
-    min_correspondences: int = Field(30, ge=3)  # fewer mutual matches: fall back to one-way
+    min_correspondences: int = Field(30, ge=3, le=_INT32)  # fewer mutual matches: fall back to one-way
 
 
 class GlobalConfig(Settings):
@@ -83,21 +84,21 @@ class GlobalConfig(Settings):
     confidence: float = Field(0.999, gt=0, lt=1)
     # both per run of the engine: each estimate ("auto": the uniform and the graph-guided run),
     # each alternative and each rival search has its own
-    max_iterations: int = Field(100_000, ge=1)
+    max_iterations: int = Field(100_000, ge=1, le=_INT32)
     time_budget: float | None = Field(None, gt=0)
-    max_correspondences: int = Field(8000, ge=3)  # the best by quality are kept
+    max_correspondences: int = Field(8000, ge=3, le=10_000_000)  # the best by quality are kept
     # the compatibility graph's nodes (global_registration.graph_candidates: half the most
     # compatible with 500 random correspondences, half the best by feature quality). Over the
     # benchmark's 36 real and 60 simulated runs (before the second estimate per scale) 1,500
     # gave 74 trusted right poses, 1,000 gave 72; the global stage's median on the real runs
     # was 17 ms against 15 ms
-    graph_size: int = Field(1500, ge=3)
+    graph_size: int = Field(1500, ge=3, le=20_000)  # a dense graph_size^2 matrix: 400 MB at the limit
     # "auto": uniform sampling first, this long (the real pairs the uniform sampler solves stop
     # within 1,200; the rest is time lost before the graph sampler on low inlier ratios)
-    uniform_iterations: int = Field(2_000, ge=1)
+    uniform_iterations: int = Field(2_000, ge=1, le=_INT32)
     # global estimates more per scale when a pose does not validate, each on the correspondences
     # that no pose tried so far explains
-    alternatives: int = Field(1, ge=0)
+    alternatives: int = Field(1, ge=0, le=100)
 
 
 class RefineConfig(Settings):
@@ -105,7 +106,7 @@ class RefineConfig(Settings):
     # ICP runs on the clouds of the scale the global estimate came from, then on those of
     # voxel_size (normals reused from the feature stage)
     distance: float = Field(2.0, gt=0)  # correspondence distance, in voxel sizes of the clouds ICP runs on
-    max_iterations: int = Field(30, ge=1)
+    max_iterations: int = Field(30, ge=1, le=10_000)
     # ICP stops when an iteration changes its fitness by less than this and its inlier RMSE by
     # less than this many correspondence distances (Open3D's test is on absolute changes: the
     # fixed 1e-6 m it replaces was far tighter at KITTI's scale than at the bunny's). 1e-4 cut
@@ -118,14 +119,14 @@ class ValidationConfig(Settings):
     """When a result is trusted: enough feature correspondences agree with the refined pose,
     enough of the source overlaps the target, and ICP moved the global estimate only a little."""
 
-    min_inliers: int = Field(10, ge=3)
+    min_inliers: int = Field(10, ge=3, le=_INT32)
     min_inlier_ratio: float = Field(0.005, ge=0, le=1)
     min_fitness: float = Field(0.3, ge=0, le=1)  # a wrong indoor pose with 19 agreeing matches had 0.24
     # agreeing matches off their dominant plane: two LiDAR scans of different streets, their
     # grounds aligned, had 61 agreeing matches, 10 of them off the ground; wrong poses of half
     # 3DMatch fragments 1-7; right poses of the real pairs 48 and more, of half 3DMatch
     # fragments at the coarse scale 15-24 (a thin margin, measured on few pairs)
-    min_off_plane_inliers: int = Field(12, ge=0)
+    min_off_plane_inliers: int = Field(12, ge=0, le=_INT32)
     # smallest / largest eigenvalue of the point-to-plane information of the overlap (see
     # _constraint_ratio): a plane, a corridor or a sphere leaves a direction unconstrained
     # (synthetic ones: 0.0001-0.0013); the real pairs had 0.079-0.39 (their crops' right poses
@@ -158,11 +159,11 @@ class RegistrationConfig(Settings):
     every stage; None chooses it from the scans' extent and density."""
 
     voxel_size: float | None = Field(None, gt=0)
-    voxel_points: int = Field(12_000, ge=100)  # without voxel_size: points left in the larger scan
+    voxel_points: int = Field(12_000, ge=100, le=100_000_000)  # without voxel_size: points left in the larger scan
     # coarse to fine: the global stage runs at these multiples of voxel_size, coarsest first, and
     # the first result that validates is kept (refined by ICP at voxel_size); (1.0,) runs once
     scales: tuple[Annotated[float, Field(gt=0)], ...] = Field((2.5, 1.0), min_length=1)
-    seed: int | None = Field(0, ge=0)
+    seed: int | None = Field(0, ge=0, le=2**63 - 1)
     preprocess: PreprocessConfig = PreprocessConfig()
     features: FeatureConfig = FeatureConfig()
     matching: MatchingConfig = MatchingConfig()

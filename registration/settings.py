@@ -11,6 +11,14 @@ from .errors import InvalidInputError
 __all__ = ["Settings", "format_validation_error"]
 
 
+def _shown(value: Any) -> str:
+    """``repr(value)``, a huge integer as its size, anything else cut at 80 characters."""
+    if isinstance(value, int) and not isinstance(value, bool) and abs(value) >= 10**30:
+        return f"an integer of {len(str(abs(value)))} digits"
+    text = repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
 def format_validation_error(exc: ValidationError, prefix: str = "") -> str:
     """One line naming each bad field, the rule it broke and the value given."""
     parts = []
@@ -22,7 +30,7 @@ def format_validation_error(exc: ValidationError, prefix: str = "") -> str:
         elif err.get("type") == "value_error" and isinstance(err.get("ctx", {}).get("error"), InvalidInputError):
             parts.append(f"{prefix}{loc}: {err['ctx']['error']}")  # a nested section's own message
         elif "input" in err:
-            parts.append(f"{prefix}{loc}: {msg[0].lower() + msg[1:]}, got {err['input']!r}")
+            parts.append(f"{prefix}{loc}: {msg[0].lower() + msg[1:]}, got {_shown(err['input'])}")
         else:
             parts.append(f"{prefix}{loc}: {msg}")
     return "; ".join(parts)

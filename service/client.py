@@ -28,6 +28,7 @@ is answered to the caller once: the answer of the attempt that was not refused.
 from __future__ import annotations
 
 import logging
+import math
 import random
 import threading
 import time
@@ -41,7 +42,7 @@ import numpy as np
 from registration.errors import InvalidInputError
 from registration.pipeline import RegistrationConfig, RegistrationResult
 
-from .config import check_prefix, open_session, zenoh_config
+from .config import check_instance, check_prefix, open_session, zenoh_config
 from .errors import (
     BusyError,
     NoServiceError,
@@ -73,6 +74,19 @@ REFUSED_PAUSE = 0.5
 its own key) comes after the others in :meth:`ServiceView.pick`."""
 MIN_ATTEMPT = 0.05
 """No further attempt is made with less than this many seconds of the caller's timeout left."""
+
+
+def _seconds(value: Any, what: str = "timeout") -> float:
+    """``value`` as a positive, finite number of seconds, else InvalidInputError (zenoh raised
+    its own ValueError for a negative one, and took NaN for negative)."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        v = math.nan
+    if not (math.isfinite(v) and v > 0):
+        msg = f"{what} must be a positive, finite number of seconds, got {value!r}"
+        raise InvalidInputError(msg)
+    return v
 
 
 def _deadline_ms(timeout: float) -> float:
@@ -288,7 +302,7 @@ class RegistrationClient:
                  health_interval: float = 0.5, seed: int | None = None) -> None:
         self.endpoints = (connect,) if isinstance(connect, str) else tuple(connect)
         self.prefix = check_prefix(prefix)
-        self.timeout = float(timeout)
+        self.timeout = _seconds(timeout)
         self.dtype = dtype
         self.spread = spread
         self.health_interval = float(health_interval)
@@ -414,7 +428,7 @@ class RegistrationClient:
         ``Timeout`` error replies, which may come more than once, are not answers. Raises the
         :class:`RemoteError` of an error reply, :class:`ServiceTimeoutError` without answer
         within ``timeout``, :class:`NoServiceError` when nothing serves ``key``."""
-        wait = self.timeout if timeout is None else float(timeout)
+        wait = self.timeout if timeout is None else _seconds(timeout)
         t0 = time.monotonic()
         answers = self._answers(key, payload, wait)
         if len(answers) > 1:
@@ -433,7 +447,7 @@ class RegistrationClient:
         own copy of the maps) and return the JSON of the ok answers and the errors of the
         error replies. Raises :class:`ServiceTimeoutError` or :class:`NoServiceError` when
         no answer comes."""
-        wait = self.timeout if timeout is None else float(timeout)
+        wait = self.timeout if timeout is None else _seconds(timeout)
         docs: list[dict[str, Any]] = []
         errors: list[ServiceError] = []
         for ok, raw in self._answers(key, payload, wait):
@@ -467,7 +481,9 @@ class RegistrationClient:
             raise InvalidInputError(msg)
         if target_map is not None:
             check_map_id(target_map)
-        wait = self.timeout if timeout is None else float(timeout)
+        if worker is not None:
+            check_instance(worker, "worker")
+        wait = self.timeout if timeout is None else _seconds(timeout)
         t_end = time.monotonic() + wait
         rid = request_id if request_id is not None else uuid.uuid4().hex[:16]
         src = _cloud(source, "source")
@@ -559,6 +575,8 @@ class RegistrationClient:
 
     def health(self, *, timeout: float = 5.0, worker: str | None = None) -> dict[str, Any]:
         """The service's ``health`` reply (version, uptime, queue depth, workers, latencies ...)."""
+        if worker is not None:
+            check_instance(worker, "worker")
         key = f"{self.prefix}/workers/{worker}/health" if worker is not None else f"{self.prefix}/health"
         doc = self.query(key, timeout=timeout, kind="health")
         doc.pop("_round_trip", None)

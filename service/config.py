@@ -60,6 +60,7 @@ log = logging.getLogger(__name__)
 ENV_PREFIX = "SCANREG_"
 
 _KEY_CHUNK = re.compile(r"[^*$?#/\s]+")
+_INSTANCE = re.compile(r"[A-Za-z0-9_.\-]{1,32}")
 _LOOPBACK = re.compile(r"^[a-z]+/(127\.\d+\.\d+\.\d+|localhost|\[::1\])(:\d+)?$")
 
 
@@ -71,6 +72,15 @@ def check_prefix(prefix: str, what: str = "prefix") -> str:
                f"without '*', '$', '?', '#' or spaces")
         raise InvalidInputError(msg)
     return prefix
+
+
+def check_instance(name: Any, what: str = "instance") -> str:
+    """``name`` if it can name a service instance (1-32 of A-Z a-z 0-9 _ . -: one key chunk, no
+    wildcard), else InvalidInputError: a client sending to instance '*' reached every one."""
+    if not isinstance(name, str) or _INSTANCE.fullmatch(name) is None:
+        msg = f"{what} {name!r} must be 1-32 characters of A-Z a-z 0-9 _ . -"
+        raise InvalidInputError(msg)
+    return name
 
 
 class ScoutingConfig(Settings):
@@ -223,9 +233,11 @@ class ServiceConfig(Settings):
     @field_validator("instance")
     @classmethod
     def _instance(cls, v: str | None) -> str | None:
-        if v is not None and re.fullmatch(r"[A-Za-z0-9_.\-]{1,32}", v) is None:
-            msg = f"instance {v!r} must be 1-32 characters of A-Z a-z 0-9 _ . -"
-            raise ValueError(msg)
+        if v is not None:
+            try:
+                check_instance(v)
+            except InvalidInputError as exc:
+                raise ValueError(str(exc)) from None
         return v
 
     @property

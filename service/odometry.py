@@ -287,6 +287,11 @@ class OdometryRunner:
                     return
                 payload, received = self._slot  # type: ignore[misc]
                 self._slot = None
+            if not payload:  # the odometry process takes b"" for its stop: refused here, as any bad scan
+                with self._lock:
+                    self.counts["errors"] += 1
+                log.warning("odometry %r: scan refused: an empty sample (0 bytes)", self.config.name)
+                continue
             try:
                 self._conn.send_bytes(payload)
                 out = self._conn.recv() if self._conn.poll(60.0) else {"error": "no answer within 60 s"}

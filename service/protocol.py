@@ -39,6 +39,7 @@ from numpy.typing import NDArray
 
 from registration.errors import InvalidInputError
 from registration.pipeline import RegistrationConfig
+from registration.poses import rigid_pose
 
 from .errors import ProtocolError
 
@@ -212,7 +213,10 @@ def encode_message(metadata: Mapping[str, Any], buffers: Sequence[Buffer] = ()) 
         offset += len(raw)
     meta = dict(metadata)
     meta["buffers"] = descriptors
-    text = json.dumps(meta, separators=(",", ":"), allow_nan=False).encode("utf-8")
+    try:
+        text = json.dumps(meta, separators=(",", ":"), allow_nan=False).encode("utf-8")
+    except (TypeError, ValueError) as exc:  # a NaN or an object among the metadata
+        raise _fail(f"the request's metadata is not JSON: {exc}") from None
     return b"".join([_HEADER.pack(MAGIC, PROTOCOL_VERSION, 0, len(text)), text, *chunks])
 
 
@@ -227,10 +231,14 @@ def _points_buffer(name: str, data: Any, dtype: str) -> Buffer:
 
 
 def _pose_list(t: Any, what: str) -> list[list[float]]:
-    arr = np.asarray(t, dtype=np.float64)
+    try:
+        arr = np.asarray(t, dtype=np.float64)
+    except (TypeError, ValueError):  # ragged rows, words
+        raise _fail(f"{what} must be a 4x4 matrix of numbers, got {_short(t)}") from None
     if arr.shape != (4, 4):
         msg = f"{what} must be a 4x4 matrix, got shape {arr.shape}"
         raise _fail(msg)
+    rigid_pose(arr, what)  # what the service would refuse (NaN, not rigid), refused before sending
     return [[float(v) for v in row] for row in arr]
 
 
@@ -239,6 +247,13 @@ def _config_overrides(config: RegistrationConfig | Mapping[str, Any] | None) -> 
         return {}
     if isinstance(config, RegistrationConfig):
         return dict(config.model_dump(mode="json", by_alias=True, exclude_defaults=True))
+    if not isinstance(config, Mapping):
+        msg = f"config must be a RegistrationConfig or a mapping of its fields, got {type(config).__name__}"
+        raise InvalidInputError(msg)
+    try:
+        RegistrationConfig(**config)  # the service would refuse what this refuses (NaN, unknown fields, ...)
+    except TypeError as exc:  # keys that are not strings
+        raise InvalidInputError(f"config: {exc}") from None
     return dict(config)
 
 
@@ -355,7 +370,14 @@ def _is_int(v: Any) -> TypeGuard[int]:
 
 
 def _is_number(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
+    """A JSON number that is a float too: JSON integers have no bound, and 10**400 made float()
+    raise OverflowError (an internal error, its request_id lost) where a bad request was due."""
+    if isinstance(v, bool):
+        return False
+    return isinstance(v, float) or (isinstance(v, int) and -_FLOAT_MAX <= v <= _FLOAT_MAX)
+
+
+_FLOAT_MAX = int(np.finfo(np.float64).max)
 
 
 def _request_id(meta: dict[str, Any]) -> str | None:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from registration import InvalidInputError, RegistrationResult, register, synthetic
+from registration import InvalidInputError, RegistrationConfig, RegistrationResult, register, synthetic
 from registration.pairs import random_motion
 
 UTM = np.array([512_345.0, 4_201_234.0, 120.0])
@@ -121,14 +121,18 @@ def test_all_points_identical_is_a_clear_error() -> None:
 
 @pytest.mark.parametrize("n", [3, 10, 30, 100])
 def test_scans_of_a_few_points(n: int) -> None:
-    src, tgt, _ = _split(synthetic.ground_scene(60_000, seed=2).data, seed=4, keep=1.0)
+    src, tgt, truth = _split(synthetic.ground_scene(60_000, seed=2).data, seed=4, keep=1.0)
     if n < 10:
         with pytest.raises(InvalidInputError, match=f"source has {n} usable points, need at least 10"):
             register(src[:n], tgt[:n])
         return
-    res = register(src[:n], tgt[:n])
+    res = register(src[:n], tgt[:n], RegistrationConfig(seed=0))
     _finite(res)
-    assert not res.success  # a few scattered points of a large scene: nothing to match
+    # The same n points of the scene, one copy displaced: 10 and 30 are too few to trust; 100 at a
+    # voxel of their own spacing (it once shrank to nothing below 12,000 points) register right
+    rot, trans = _errors(np.asarray(res.transformation), truth)
+    assert res.success == (n >= 100), (n, rot, trans, res.diagnostics.get("failure"))
+    assert not res.success or (rot < 0.5 and trans < 0.2), (rot, trans)
 
 
 @pytest.mark.parametrize("where", ["both", "target"])

@@ -164,12 +164,15 @@ def test_map_puts_of_garbage_are_refused_and_the_service_goes_on(service: Any, c
     rng = np.random.default_rng(4)
     garbage = {
         "identical": (np.ones((5000, 3)), "the scans have no extent"),
-        "huge": (rng.uniform(-1e300, 1e300, (5000, 3)), "must be positive and finite"),
-        "spread": (np.r_[small[1], rng.uniform(-1e300, 1e300, (10, 3))], "too small for points reaching"),
+        "huge": (rng.uniform(-1e300, 1e300, (5000, 3)), "beyond the 1e+15 supported"),
+        "far": (np.r_[small[1], rng.uniform(-1e300, 1e300, (10, 3))], "beyond the 1e+15 supported"),
+        "spread": (np.r_[small[1], rng.uniform(-1e14, 1e14, (10, 3))], "too small for points reaching"),
         "few": (rng.normal(size=(5, 3)), "usable points, need at least 10"),
     }
     for name, (points, pattern) in garbage.items():
-        got = pending_replies(client.session.get(f"{PREFIX}/maps/{name}", payload=encode_map_put(points), timeout=30.0))
+        config = {"voxel_size": 0.01} if name == "spread" else None  # 1e14 / 0.01: keys past 4.5e15
+        got = pending_replies(client.session.get(f"{PREFIX}/maps/{name}", payload=encode_map_put(points, config=config),
+                                                 timeout=30.0))
         assert len(got) == 1 and not got[0][0], (name, got)
         code, msg, _ = decode_error(got[0][1])
         assert code == "bad_request" and pattern in msg, (name, msg)

@@ -78,8 +78,10 @@ def pair_files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
              "noise_b": tmp / "noise_b.npy"}
     np.save(files["source"], src)
     np.save(files["target"], tgt)
-    np.save(files["noise_a"], rng.uniform(-10, 10, (3000, 3)))
-    np.save(files["noise_b"], rng.uniform(-10, 10, (3000, 3)))
+    # a 10 m and a 100 m box of random points: nothing to align. (Two samples of one box are the
+    # same cube: registered, up to its symmetries, once their voxel size stopped collapsing.)
+    np.save(files["noise_a"], rng.uniform(0, 10, (3000, 3)))
+    np.save(files["noise_b"], rng.uniform(100, 200, (3000, 3)))
     return files
 
 

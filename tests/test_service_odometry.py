@@ -198,3 +198,27 @@ def test_frames_faster_than_processing_are_dropped_and_counted(service: Any,
     dropped = runner.counts["dropped"] - before["dropped"]
     processed = runner.counts["processed"] - before["processed"]
     assert dropped >= n // 2 and processed >= 2, (dropped, processed)  # the first and the newest at least
+
+
+def test_an_empty_sample_is_a_refused_scan_not_the_odometry_processs_stop(
+        service: Any, stream: tuple[list[bytes], np.ndarray, str]) -> None:
+    """0 bytes is the odometry process's stop signal on its pipe: an empty sample once ended
+    the process, and the map started anew. It is counted as a refused scan; the process and
+    its map stay."""
+    msgs, _, _ = stream
+    runner = service.odometry
+    pid = runner._process.pid
+    pub_session = session(connect=(service.endpoint,), mode="client")
+    try:
+        pub = pub_session.declare_publisher(SCAN_KEY)
+        time.sleep(0.3)
+        before = dict(runner.counts)
+        pub.put(b"")
+        assert wait_for(lambda: runner.counts["errors"] - before["errors"] == 1, 10.0), runner.counts
+        pub.put(msgs[-1])
+        assert wait_for(lambda: runner.counts["processed"] - before["processed"] == 1, 20.0), runner.counts
+        pub.undeclare()
+    finally:
+        pub_session.close()
+    assert runner._process.pid == pid and runner._process.is_alive()
+    assert runner.counts["errors"] - before["errors"] == 1

@@ -184,6 +184,18 @@ MALFORMED: list[tuple[str, bytes, str, str]] = [
     ("init not rigid", _with(_meta(buffers=[_SRC_DESC], init=[[2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0],
                                                               [0, 0, 0, 1]]), _SRC_BYTES), "bad_request",
      "rotation is not orthonormal"),
+    # JSON integers have no bound: 10**400 made float() raise OverflowError, answered 'internal'
+    ("huge integer deadline", _with(_meta(buffers=[_SRC_DESC], deadline_ms=10**400), _SRC_BYTES), "bad_request",
+     "deadline_ms must be a positive number of milliseconds, got 1000000"),
+    ("huge integer in init", _with(_meta(buffers=[_SRC_DESC], init=[[10**400, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0],
+                                                                    [0, 0, 0, 1]]), _SRC_BYTES), "bad_request",
+     "init must be a 4x4 list of numbers"),
+    # integers past what Open3D takes failed in the worker, answered 'internal'
+    ("config integer past its bound", _with(_meta(buffers=[_SRC_DESC], config={"features": {"normal_max_nn": 2**31}}),
+                                            _SRC_BYTES), "bad_request",
+     "normal_max_nn: input should be less than or equal to 1000, got 2147483648"),
+    ("config integer of 401 digits", _with(_meta(buffers=[_SRC_DESC], config={"voxel_points": 10**400}), _SRC_BYTES),
+     "bad_request", "voxel_points: input should be less than or equal to 100000000, got an integer of 401 digits"),
     ("unknown config option", _with(_meta(buffers=[_SRC_DESC], config={"voxel": 1}), _SRC_BYTES), "bad_request",
      "config: invalid RegistrationConfig: voxel: unknown option"),
     ("bad config value", _with(_meta(buffers=[_SRC_DESC], config={"voxel_size": -1}), _SRC_BYTES), "bad_request",

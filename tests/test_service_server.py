@@ -13,7 +13,8 @@ import pytest
 import registration
 from registration import RegistrationConfig, register
 from service.client import RegistrationClient
-from service.errors import NoServiceError, ServiceTimeoutError, UnknownMapError
+from registration.errors import InvalidInputError
+from service.errors import NoServiceError, ProtocolError, ServiceTimeoutError, UnknownMapError
 from service.protocol import decode_error, decode_reply, encode_align_request, encode_map_put
 
 from .conftest import assert_pose_close
@@ -276,3 +277,32 @@ def test_kitti_round_trip_against_local(client: RegistrationClient) -> None:
           f"{np.median(cached):.3f} s (map prepared in {stored['timings']['total']:.3f} s)")
     assert remote.success
     assert np.median(remote_t) < 2.0 * np.median(local_t) + 0.3
+
+
+@pytest.mark.parametrize(("call", "error", "pattern"), [
+    # these raised json's, numpy's or zenoh's ValueError (or TypeError) before
+    (lambda c, s: c.register(s, s, init=np.where(np.eye(4) == 1, np.nan, 0.0)), InvalidInputError,
+     r"init: 4 non-finite values"),
+    (lambda c, s: c.register(s, s, init=[[1, 0], [0, 1, 0]]), ProtocolError, r"init must be a 4x4 matrix of numbers"),
+    (lambda c, s: c.register(s, s, init="abc"), ProtocolError, r"init must be a 4x4 matrix of numbers"),
+    (lambda c, s: c.register(s, s, config={"voxel_size": float("nan")}), InvalidInputError,
+     r"voxel_size: input should be a finite number"),
+    (lambda c, s: c.register(s, s, config={"voxel_size": object()}), InvalidInputError, r"voxel_size: input should be"),
+    (lambda c, s: c.register(s, s, config="voxel_size=1"), InvalidInputError,
+     r"config must be a RegistrationConfig or a mapping of its fields, got str"),
+    (lambda c, s: c.put_map("m1", s, voxel_size=float("inf")), InvalidInputError,
+     r"voxel_size: input should be a finite number"),
+    (lambda c, s: c.register(s, s, timeout=-1), InvalidInputError,
+     r"timeout must be a positive, finite number of seconds, got -1"),
+    (lambda c, s: c.register(s, s, timeout=float("nan")), InvalidInputError, r"got nan"),
+    (lambda c, s: c.register(s, s, timeout=float("inf")), InvalidInputError, r"got inf"),
+    (lambda c, s: c.health(timeout=-1), InvalidInputError, r"timeout must be a positive"),
+    # '*' reached every instance, each computing the request
+    (lambda c, s: c.register(s, s, worker="*"), InvalidInputError, r"worker '\*' must be 1-32 characters"),
+    (lambda c, s: c.health(worker="a/b"), InvalidInputError, r"worker 'a/b' must be 1-32 characters"),
+])
+def test_client_refuses_bad_arguments_with_the_projects_errors(client: RegistrationClient, call: Any,
+                                                               error: type[Exception], pattern: str) -> None:
+    with pytest.raises(error, match=pattern):
+        call(client, np.random.default_rng(0).random((50, 3)))
+    assert client.health()["workers_alive"] == 2  # and the service still answers

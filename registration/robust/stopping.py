@@ -34,9 +34,9 @@ def iteration_bound(inlier_ratio: float, sample_size: int, confidence: float,
 
 class StoppingCriteria(Settings):
     confidence: float = Field(0.999, gt=0, lt=1)
-    max_iterations: int = Field(100_000, ge=1)
-    min_iterations: int = Field(0, ge=0)
-    stop_inliers: int | None = Field(None, ge=1)  # stop once the consensus has this many
+    max_iterations: int = Field(100_000, ge=1, le=2**62)
+    min_iterations: int = Field(0, ge=0, le=2**62)
+    stop_inliers: int | None = Field(None, ge=1, le=2**62)  # stop once the consensus has this many
     time_budget: float | None = Field(None, gt=0)  # seconds from the call (the first batch always runs); the best model so far is returned
 
     @model_validator(mode="after")
