@@ -370,3 +370,10 @@ def test_pose_errors_are_judged_in_the_undisplaced_sources_frame() -> None:
     d_case = np.linalg.solve(case.truth, truth)  # the case's displacement: truth = original @ inv(D)
     assert np.linalg.norm(d_case[:3, 3]) > 10.0
     assert case.errors(truth @ tilt @ np.linalg.inv(d_case)) == pytest.approx((0.5, 0.0), abs=1e-6)
+
+
+def test_a_negative_time_difference_is_formatted_in_its_unit() -> None:
+    """The service's overhead can be negative (a noisy machine): it read '-6.32e+03 µs'."""
+    from registration.bench.report import fmt_time
+
+    assert (fmt_time(-6.32e-3), fmt_time(-2e-6), fmt_time(0.5), fmt_time(1.5)) == ("-6.32 ms", "-2 µs", "500 ms", "1.5 s")

@@ -58,6 +58,8 @@ class BenchOutputs:
 def fmt_time(s: float) -> str:
     if not math.isfinite(s):
         return "n/a"
+    if s < 0:  # a difference of times
+        return "-" + fmt_time(-s)
     if s < 1e-3:
         return f"{s * 1e6:.3g} µs"
     if s < 1.0:
