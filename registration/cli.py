@@ -66,27 +66,35 @@ def _recording(save: Path | None, connect: str | None, layout: str = "registrati
     if save is None and connect is None:
         yield None
         return
-    # rerun's Rust logger would print lines of its own beside the one error line (RUST_LOG=warn shows them)
+    # rerun's Rust logger would print lines of its own beside the one error line (RUST_LOG=warn
+    # shows them); the caller's setting is kept, and restored after
+    previous = os.environ.get("RUST_LOG")
     os.environ.setdefault("RUST_LOG", "off")
-    from .visualize import rerun_visualizer
+    try:
+        from .visualize import rerun_visualizer
 
-    sink = f"--rerun {save}" if save is not None else f"--rerun-connect {connect}"
-    try:
-        vis = rerun_visualizer(save=save, connect=connect, layout=layout)
-    except RuntimeError as exc:
-        msg = f"{sink}: {_line(exc)}"
-        raise InvalidInputError(msg) from None
-    try:
-        yield vis
-    except BaseException:
-        with contextlib.suppress(RuntimeError):  # the error in flight is the one to report
+        sink = f"--rerun {save}" if save is not None else f"--rerun-connect {connect}"
+        try:
+            vis = rerun_visualizer(save=save, connect=connect, layout=layout)
+        except RuntimeError as exc:
+            msg = f"{sink}: {_line(exc)}"
+            raise InvalidInputError(msg) from None
+        try:
+            yield vis
+        except BaseException:
+            with contextlib.suppress(RuntimeError):  # the error in flight is the one to report
+                vis.close()
+            raise
+        try:
             vis.close()
-        raise
-    try:
-        vis.close()
-    except RuntimeError as exc:
-        msg = f"{sink}: the recording failed ({_line(exc)})"
-        raise InvalidInputError(msg) from None
+        except RuntimeError as exc:
+            msg = f"{sink}: the recording failed ({_line(exc)})"
+            raise InvalidInputError(msg) from None
+    finally:
+        if previous is None:
+            os.environ.pop("RUST_LOG", None)
+        else:
+            os.environ["RUST_LOG"] = previous
 
 
 class ModelName(str, enum.Enum):

@@ -254,24 +254,27 @@ def _warm_worker() -> None:
     warmup()
 
 
-def align_remote(client: Any, pair: BatchPair, config: Any, timeout: float) -> dict[str, Any]:
+def align_remote(client: Any, pair: BatchPair, config: Any, timeout: float,
+                 stop: threading.Event | None = None) -> dict[str, Any]:
     """Register ``pair`` on the service through ``client`` within ``timeout`` seconds, sending
-    it again after a pause while every instance answers ``busy``."""
+    it again after a pause while every instance answers ``busy`` (not once ``stop`` is set:
+    an interrupted batch waits for the requests in flight only)."""
     from service.errors import BusyError
 
     t_end = time.monotonic() + timeout
     pause = _BUSY_PAUSE[0]
+    stop = stop if stop is not None else threading.Event()
     try:
         src, tgt, init = _read(pair)
         while True:
             try:
-                res = client.register(src, tgt, config=config, init=init, timeout=t_end - time.monotonic(),
-                                      request_id=f"batch-{pair.index}")
+                # (reading may have spent the timeout: the request then times out at once)
+                res = client.register(src, tgt, config=config, init=init,
+                                      timeout=max(t_end - time.monotonic(), 1e-3), request_id=f"batch-{pair.index}")
                 return _done(pair, res)
             except BusyError:
-                if t_end - time.monotonic() < pause + 0.5:
+                if t_end - time.monotonic() < pause + 0.5 or stop.wait(pause):
                     raise
-                time.sleep(pause)
                 pause = min(2 * pause, _BUSY_PAUSE[1])
     except Exception as exc:  # noqa: BLE001
         log.debug("pair %s failed", pair.id, exc_info=True)
@@ -356,7 +359,8 @@ def batch(
             task = bar.add_task("starting", total=len(pairs))
 
             def emit(record: dict[str, Any]) -> None:
-                with lock:
+                # signals held: an interrupt between the write and the count lost a kept result
+                with lock, _signals_held():
                     sink.write(json.dumps(record, allow_nan=False, default=_plain) + "\n")
                     sink.flush()
                     tally.add(record)
@@ -477,6 +481,20 @@ class _Interrupted(BaseException):
 
 
 @contextlib.contextmanager
+def _signals_held() -> Iterator[None]:
+    """SIGINT and SIGTERM held back (delivered on leaving) in the main thread."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held = {signal.SIGINT, signal.SIGTERM}
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
+@contextlib.contextmanager
 def _signals_interrupt() -> Iterator[None]:
     """SIGINT and SIGTERM raise :class:`_Interrupted` in the main thread (elsewhere signals cannot
     be handled: nothing changes)."""
@@ -543,5 +561,10 @@ def _through_service(pairs: list[BatchPair], client: Any, config: Any, timeout: 
     in_flight = max(REQUESTS_PER_WORKER, min(MAX_IN_FLIGHT, REQUESTS_PER_WORKER * workers))
     log.info("batch: %d pairs, %d live worker(s), %d request(s) in flight", len(pairs), workers, in_flight)
     bar.update(task, description=f"{workers} worker(s) live, {in_flight} requests in flight")
+    stop = threading.Event()
     with cf.ThreadPoolExecutor(in_flight, thread_name_prefix="scanreg-batch") as pool:
-        _run_all(pairs, lambda p: pool.submit(align_remote, client, p, config, timeout), emit)
+        try:
+            _run_all(pairs, lambda p: pool.submit(align_remote, client, p, config, timeout, stop), emit)
+        except BaseException:
+            stop.set()  # no more retries of busy pairs: the pool's exit waits for the requests in flight
+            raise

@@ -12,6 +12,7 @@ from __future__ import annotations
 import enum
 import json
 import logging
+import math
 import signal
 import sys
 import threading
@@ -163,7 +164,9 @@ def call(
     voxel_size: Annotated[float | None, typer.Option(help="Voxel size in scan units (default: chosen from the scans).")] = None,
     seed: Annotated[int, typer.Option(help="Random seed (reproducible runs).")] = 0,
     init: Annotated[Path | None, typer.Option(help="Initial guess of T_target_source, a 4x4 text matrix.")] = None,
-    out: Annotated[Path | None, typer.Option(help="Write the 4x4 result here.")] = None,
+    out: Annotated[Path | None, typer.Option(
+        help="Write the 4x4 result here, only when it is trusted (exit code 0); otherwise the file is left as it was.",
+    )] = None,
     timeout: Annotated[float, typer.Option(help="Seconds to wait for the answer.")] = 60.0,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
     tls_root_ca: Annotated[Path | None, typer.Option("--tls-root-ca", help="PEM certificate of the CA that vouches for the service (for tls/HOST:PORT endpoints).")] = None,
@@ -194,8 +197,12 @@ def call(
 
     if (target is None) == (target_map is None):
         raise typer.BadParameter("give TARGET or --target-map (one of them)")
-    if not timeout > 0:
-        raise typer.BadParameter(f"--timeout must be positive, got {timeout}")
+    if not (math.isfinite(timeout) and timeout > 0):
+        raise typer.BadParameter(f"--timeout must be positive and finite, got {timeout}")
+    if out is not None:
+        from .cli import _check_out
+
+        _check_out(out, source, *((target,) if target is not None else ()))
     endpoints = tuple(connect) if connect else (DEFAULT_ENDPOINT,)
     try:
         tls = TlsConfig(root_ca_certificate=tls_root_ca, connect_certificate=tls_certificate,
@@ -210,7 +217,7 @@ def call(
     tgt = read_points(target) if target is not None else None
     with RegistrationClient(endpoints, prefix, timeout=timeout, zenoh=entries) as client:
         res = client.register(src, tgt, target_map=target_map, config=cfg, init=t_init)
-    if out is not None:
+    if out is not None and res.success:  # as align: an untrusted matrix never replaces what the file held
         write_pose(out, res.transformation)
     if as_json:
         doc = res.to_json()

@@ -63,7 +63,7 @@ class PreprocessConfig(Settings):
 class FeatureConfig(Settings):
     normal_radius: float = Field(2.0, gt=0)  # in voxel sizes
     fpfh_radius: float = Field(5.0, gt=0)  # in voxel sizes
-    normal_max_nn: int = Field(30, ge=3, le=1000)
+    normal_max_nn: int = Field(30, ge=3, le=1000)  # neighbours per point: memory of points x max_nn
     fpfh_max_nn: int = Field(100, ge=3, le=1000)
 
 
@@ -216,8 +216,9 @@ def choose_voxel_size(source: FloatArray, target: FloatArray, *, points_wanted: 
 
     Surfaces scale as the square of the voxel size, so a few corrections of
     ``v * sqrt(count / wanted)`` from a start at 1 % of the extent converge; they stop once
-    the count is within 5 % of the wish. A scan with fewer than twice ``points_wanted`` points
-    gets at least its median point spacing.
+    the count is within 5 % of the wish. The larger scan is looked at in up to 200,000 evenly
+    spaced points; when they are fewer than twice ``points_wanted``, the voxel is at least their
+    median spacing.
     """
     from .preprocess import _checked_size, _voxel_accumulate
 
@@ -244,14 +245,14 @@ def choose_voxel_size(source: FloatArray, target: FloatArray, *, points_wanted: 
 
 
 def _spacing(points: FloatArray) -> float:
-    """The median distance from a point to its nearest other point (up to 2,000 evenly spaced
-    points asked; coincident points count once)."""
+    """The median distance from a point to its nearest other point (asked of at most 2,000
+    evenly spaced points; coincident points count once)."""
     from scipy.spatial import cKDTree
 
     pts = np.unique(points, axis=0)
     if pts.shape[0] < 2:
         return 0.0
-    d, _ = cKDTree(pts).query(pts[:: max(1, pts.shape[0] // 2000)], k=2)
+    d, _ = cKDTree(pts).query(pts[:: -(-pts.shape[0] // 2000)], k=2)  # a ceiling: at most 2,000
     return float(np.median(d[:, 1]))
 
 

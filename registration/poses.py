@@ -83,7 +83,7 @@ def _as_pose(value: ArrayLike, where: str, tol: float = ORTHONORMAL_TOLERANCE) -
     """A (4, 4) float64 copy of a (4, 4) or (3, 4) array, checked by :func:`_check_pose`."""
     try:
         arr = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):  # OverflowError: an integer past float64
         msg = f"{where}: not a numeric matrix"
         raise InvalidInputError(msg) from None
     if arr.shape == (3, 4):

@@ -51,9 +51,10 @@ Seed = int | np.random.Generator | None
 _MAX_VOXEL_KEY = 2.0**52
 
 
-def _nonempty(points: Any, what: str = "points") -> FloatArray:
-    """``points`` validated as finite (N, 3) float64 with N >= 1."""
-    arr = validate_points(points, (3,), what)
+def _nonempty(points: Any, what: str = "points", *, bounded: bool = True) -> FloatArray:
+    """``points`` validated as finite (N, 3) float64 with N >= 1 (and within the coordinate
+    limit when ``bounded``)."""
+    arr = validate_points(points, (3,), what, bounded=bounded)
     if arr.shape[0] == 0:
         msg = f"{what} is empty (0 rows); need at least 1 point"
         raise InvalidInputError(msg)
@@ -102,7 +103,7 @@ def crop_range(
     :class:`InvalidInputError` for an empty or non-finite input, a negative or non-finite bound,
     or ``min_range >= max_range``.
     """
-    arr = _nonempty(points)
+    arr = _nonempty(points, bounded=False)  # far sentinels (3.4e38: no return) are what a crop removes
     lo = None if min_range is None else float(min_range)
     hi = None if max_range is None else float(max_range)
     if lo is not None and (not math.isfinite(lo) or lo < 0.0):

@@ -81,10 +81,10 @@ def _seconds(value: Any, what: str = "timeout") -> float:
     its own ValueError for a negative one, and took NaN for negative)."""
     try:
         v = float(value)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         v = math.nan
     if not (math.isfinite(v) and v > 0):
-        msg = f"{what} must be a positive, finite number of seconds, got {value!r}"
+        msg = f"{what} must be a positive, finite number of seconds, got {repr(value)[:40]}"
         raise InvalidInputError(msg)
     return v
 

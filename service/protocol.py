@@ -233,7 +233,7 @@ def _points_buffer(name: str, data: Any, dtype: str) -> Buffer:
 def _pose_list(t: Any, what: str) -> list[list[float]]:
     try:
         arr = np.asarray(t, dtype=np.float64)
-    except (TypeError, ValueError):  # ragged rows, words
+    except (TypeError, ValueError, OverflowError):  # ragged rows, words, integers past float64
         raise _fail(f"{what} must be a 4x4 matrix of numbers, got {_short(t)}") from None
     if arr.shape != (4, 4):
         msg = f"{what} must be a 4x4 matrix, got shape {arr.shape}"
@@ -561,7 +561,10 @@ def _pose(value: Any, what: str, rid: str | None) -> FloatArray:
 
 
 def _short(value: Any) -> str:
-    text = json.dumps(value) if not isinstance(value, str) else repr(value)
+    try:
+        text = json.dumps(value) if not isinstance(value, str) else repr(value)
+    except (TypeError, ValueError):  # not JSON (numpy rows, objects): as Python shows it
+        text = repr(value)
     return text if len(text) <= 60 else text[:57] + "..."
 
 

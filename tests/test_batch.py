@@ -266,3 +266,30 @@ def test_an_interrupted_run_leaves_out_as_it_was(scans: tuple[Path, np.ndarray],
     assert stderr.strip().splitlines() == [
         f"scanreg: interrupted ({sig.name}) after {len(lines)} of 500 pairs: {out} left as it was; "
         f"the results so far are in {partial}"]
+
+
+def test_an_interrupted_batch_stops_retrying_busy_pairs(tmp_path: Path) -> None:
+    """A pair refused busy is sent again after a pause until its timeout (120 s by default);
+    once the batch is interrupted the retries stop, so the interrupt is not held up by them."""
+    import threading
+    import time
+
+    from registration.cli_batch import BatchPair, align_remote
+    from registration.io import write_points
+    from service.errors import BusyError
+
+    class Busy:
+        calls = 0
+
+        def register(self, *args: Any, **kwargs: Any) -> Any:
+            Busy.calls += 1
+            raise BusyError("every worker is busy")
+
+    pts = np.random.default_rng(0).random((50, 3))
+    write_points(tmp_path / "s.npy", pts)
+    pair = BatchPair(0, "p", tmp_path / "s.npy", tmp_path / "s.npy", None)
+    stop = threading.Event()
+    threading.Timer(0.5, stop.set).start()
+    t0 = time.monotonic()
+    record = align_remote(Busy(), pair, None, 120.0, stop)
+    assert time.monotonic() - t0 < 5.0 and record["status"] == "failed" and Busy.calls >= 1, record

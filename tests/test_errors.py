@@ -42,6 +42,8 @@ def test_error_hierarchy() -> None:
         # past 1e15 (1e200 here) the degeneracy test's eigenvalue solver raised LinAlgError
         (lambda: fit_plane(np.full((10, 3), 1e200), 0.1), r"points: a coordinate reaches 1e\+200, beyond the 1e\+15 supported"),
         (lambda: fit_plane(GOOD.astype(complex), 0.1), r"points must be a real numeric array, got dtype complex128"),
+        (lambda: fit_plane([[10**400, 0, 0]] * 5, 0.1), r"points must be a numeric array, got list: int too large"),
+        (lambda: fit_plane([[True, False, True]] * 5, 0.1), r"points must be a real numeric array, got dtype bool"),
         (lambda: fit_plane(GOOD, 0.0), r"threshold must be positive and finite, got 0.0"),
         (lambda: fit_plane(GOOD, -1), r"got -1"),
         (lambda: fit_plane(GOOD, float("nan")), r"got nan"),

@@ -103,7 +103,8 @@ def test_kiss_icp_refinement() -> None:
     assert res.success, res.diagnostics
     re, te = _errors(np.asarray(res.transformation), t_true)
     assert re < 0.5 and te < 0.1
-    assert res.diagnostics["attempts"][-1]["icp"]["iterations"] == [None] * len(res.diagnostics["attempts"][-1]["icp"]["iterations"])
+    iterations = res.diagnostics["attempts"][-1]["icp"]["iterations"]
+    assert len(iterations) >= 1 and all(n is None for n in iterations), iterations
 
 
 def test_a_small_scan_keeps_a_voxel_size_above_its_spacing() -> None:
@@ -142,7 +143,8 @@ def test_result_is_immutable_and_json() -> None:
     [
         (lambda: register(np.zeros((5, 2)), np.zeros((5, 3))), r"source must have shape \(N, 3\), got \(5, 2\)"),
         (lambda: register([[1, 2, 3], [1, 2]], np.zeros((5, 3))), r"source must be a numeric array, got list: "),
-        (lambda: register("abc", np.zeros((5, 3))), r"source must be a numeric array, got str"),
+        (lambda: register("abc", np.zeros((5, 3))), r"source must be a real numeric array, got dtype <U3"),
+        (lambda: register([[True, False, True]] * 20, np.zeros((5, 3))), r"source must be a real numeric array, got dtype bool"),
         (lambda: register(np.random.rand(50, 3).astype(complex), np.random.rand(50, 3)),
          r"source must be a real numeric array, got dtype complex128"),
         (lambda: register(np.random.rand(50, 3), np.full((50, 3), 1e300)),

@@ -78,6 +78,15 @@ def test_drop_nonfinite_rejects_bad_input(bad: object, match: str) -> None:
 # --- crop_range -----------------------------------------------------------------------------
 
 
+def test_crop_range_removes_far_sentinels_the_coordinate_limit_refuses() -> None:
+    """A driver's 'no return' rows at 3.4e38 are what max_range removes; the limit of 1e15 on
+    coordinates applies to what is left, not before the crop."""
+    pts = np.random.default_rng(0).random((100, 3))
+    pts[5] = 3.4e38
+    kept, mask = crop_range(pts, max_range=50.0)
+    assert kept.shape == (99, 3) and not mask[5]
+
+
 def test_crop_range_keeps_the_closed_interval() -> None:
     pts = np.array([[1, 0, 0], [0, 2, 0], [0, 0, 3], [3, 4, 0], [0.5, 0, 0]], dtype=float)
     kept, mask = crop_range(pts, min_range=1.0, max_range=3.0)

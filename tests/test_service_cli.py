@@ -132,6 +132,17 @@ def test_call_untrusted_exit_3(server: tuple[str, Path], pair_files: dict[str, P
     assert rc == 3 and doc["success"] is False
 
 
+def test_call_out_is_written_only_for_a_trusted_result(server: tuple[str, Path], pair_files: dict[str, Path],
+                                                       scanreg_main: Any, tmp_path: Path) -> None:
+    """As align: an untrusted matrix once replaced what --out held."""
+    ep, _ = server
+    keep = tmp_path / "keep.txt"
+    keep.write_text("PRECIOUS\n")
+    rc = scanreg_main(["call", str(pair_files["noise_a"]), str(pair_files["noise_b"]), "--connect", ep,
+                       "--prefix", "clitest", "--out", str(keep)])
+    assert rc == 3 and keep.read_text() == "PRECIOUS\n"
+
+
 @pytest.mark.parametrize(
     ("args", "pattern"),
     [

@@ -73,22 +73,24 @@ MAX_COORDINATE = 1e15
 
 def as_float_array(points: Any, what: str = "points") -> FloatArray:
     """``points`` as a float64 array (no copy when it is one), refusing what would convert with
-    a loss or not at all: complex numbers (numpy drops the imaginary part with a warning),
-    booleans, strings, dates, ragged lists."""
-    kind = points.dtype.kind if isinstance(points, np.ndarray) else "f"
-    if kind not in "iufO":
-        msg = f"{what} must be a real numeric array, got dtype {points.dtype}"
-        raise InvalidInputError(msg)
+    a loss or by accident: complex numbers (numpy drops the imaginary part with a warning),
+    booleans, strings, dates, ragged rows, integers past float64."""
     try:
-        return np.asarray(points, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
+        raw = points if isinstance(points, np.ndarray) else np.asarray(points)
+        kind = raw.dtype.kind
+        if kind in "iufO":
+            return np.asarray(raw, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError) as exc:  # OverflowError: an integer past float64
         msg = f"{what} must be a numeric array, got {type(points).__name__}: {exc}"
         raise InvalidInputError(msg) from None
+    msg = f"{what} must be a real numeric array, got dtype {raw.dtype}"
+    raise InvalidInputError(msg)
 
 
-def validate_points(points: Any, dims: tuple[int, ...], what: str = "points") -> FloatArray:
-    """Return ``points`` as a C-contiguous (N, D) float64 array, D in ``dims``, finite and within
-    :data:`MAX_COORDINATE`; raise :class:`InvalidInputError` otherwise."""
+def validate_points(points: Any, dims: tuple[int, ...], what: str = "points", *,
+                    bounded: bool = True) -> FloatArray:
+    """Return ``points`` as a C-contiguous (N, D) float64 array, D in ``dims``, finite and (when
+    ``bounded``) within :data:`MAX_COORDINATE`; raise :class:`InvalidInputError` otherwise."""
     arr = as_float_array(points, what)
     if arr.ndim != 2 or arr.shape[1] not in dims:
         want = " or ".join(f"(N, {d})" for d in dims)
@@ -99,7 +101,7 @@ def validate_points(points: Any, dims: tuple[int, ...], what: str = "points") ->
         first = int(np.flatnonzero(bad)[0])
         msg = f"{what} contain {int(bad.sum())} rows with NaN or inf values (first at row {first})"
         raise InvalidInputError(msg)
-    top = float(np.abs(arr).max()) if arr.size else 0.0
+    top = float(np.abs(arr).max()) if arr.size and bounded else 0.0
     if top > MAX_COORDINATE:
         msg = (f"{what}: a coordinate reaches {top:.3g}, beyond the {MAX_COORDINATE:g} supported "
                f"(float64 resolves only {float(np.spacing(top)):.3g} there)")
