@@ -20,6 +20,9 @@ def positive_number(value: Any, name: str) -> float:
     except (TypeError, ValueError):
         msg = f"{name} must be a number, got {type(value).__name__}"
         raise InvalidInputError(msg) from None
+    except OverflowError:  # an integer past float64
+        msg = f"{name} must be positive and finite, got an integer of {len(str(abs(value)))} digits"
+        raise InvalidInputError(msg) from None
     if not math.isfinite(v) or v <= 0.0:
         msg = f"{name} must be positive and finite, got {v}"
         raise InvalidInputError(msg)

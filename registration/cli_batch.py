@@ -39,7 +39,6 @@ import contextlib
 import csv
 import json
 import logging
-import math
 import os
 import signal
 import tempfile
@@ -52,6 +51,7 @@ from typing import IO, Annotated, Any
 
 import typer
 
+from .checks import positive_number
 from .errors import InvalidInputError, NoConsensusError, ScanregError
 
 __all__ = ["BatchPair", "batch", "read_pairs"]
@@ -336,8 +336,7 @@ def batch(
 
     from .pipeline import RegistrationConfig
 
-    if not (math.isfinite(timeout) and timeout > 0):
-        raise typer.BadParameter(f"--timeout must be positive and finite, got {timeout}")
+    positive_number(timeout, "--timeout")
     if workers_local < 1:
         raise typer.BadParameter(f"--workers-local must be at least 1, got {workers_local}")
     if connect and workers_local != 1:

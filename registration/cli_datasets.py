@@ -8,7 +8,6 @@ and failed downloads raise :class:`~registration.errors.ScanregError` subclasses
 from __future__ import annotations
 
 import json
-import math
 import os
 import urllib.parse
 from pathlib import Path
@@ -28,6 +27,7 @@ from rich.progress import (
 )
 from rich.table import Table
 
+from .checks import positive_number
 from .data.catalogue import DatasetManifest, FileEntry, get_dataset, list_datasets
 from .errors import InvalidInputError
 
@@ -116,9 +116,7 @@ def fetch_command(
     """Download dataset NAME into the cache (resuming partial downloads) and print its folder."""
     from .data.fetch import MIRROR_ENV, fetch
 
-    if not (math.isfinite(timeout) and timeout > 0):
-        msg = f"--timeout must be positive and finite, got {timeout}"
-        raise InvalidInputError(msg)
+    positive_number(timeout, "--timeout")
     if mirror is not None:
         _check_mirror(mirror, "--mirror")
     elif os.environ.get(MIRROR_ENV):

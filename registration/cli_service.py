@@ -12,7 +12,6 @@ from __future__ import annotations
 import enum
 import json
 import logging
-import math
 import signal
 import sys
 import threading
@@ -191,14 +190,14 @@ def call(
     for name in ("service", "registration"):
         logging.getLogger(name).setLevel(logging.WARNING)
 
+    from .checks import positive_number
     from .io import read_points
     from .pipeline import RegistrationConfig
     from .poses import read_pose, write_pose
 
     if (target is None) == (target_map is None):
         raise typer.BadParameter("give TARGET or --target-map (one of them)")
-    if not (math.isfinite(timeout) and timeout > 0):
-        raise typer.BadParameter(f"--timeout must be positive and finite, got {timeout}")
+    positive_number(timeout, "--timeout")
     if out is not None:
         from .cli import _check_out
 

@@ -21,6 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .errors import InvalidInputError
+from .poses import rigid_pose
 from .robust.models import validate_points
 
 __all__ = ["IcpResult", "icp", "evaluate_alignment", "convergence_criteria"]
@@ -91,8 +92,6 @@ def evaluate_alignment(source: Any, target: Any, transformation: FloatArray,
 
 
 def _check_pose(init: Any) -> FloatArray:
-    from .poses import rigid_pose
-
     return np.eye(4) if init is None else rigid_pose(init, "init")
 
 
@@ -172,9 +171,9 @@ def icp(
     ``voxel_sizes`` is the schedule (largest first); at level ``k`` the clouds are downsampled
     at ``voxel_sizes[k]`` and the correspondence distance is
     ``max_correspondence_distance * voxel_sizes[k] / finest``, ``finest`` the smallest non-zero
-    size. A level of size 0 matches within ``max_correspondence_distance`` on the clouds as given, with ``source_normals``/``target_normals`` (N, 3) when supplied (the
-    pipeline passes the clouds and normals its features were computed on, so nothing is
-    computed twice). The final measures are taken at the last level. ``on_iteration``, if
+    size. A level of size 0 matches within ``max_correspondence_distance`` on the clouds as
+    given, with ``source_normals``/``target_normals`` (N, 3) when supplied (the pipeline passes
+    the clouds and normals its features were computed on, so nothing is computed twice). The final measures are taken at the last level. ``on_iteration``, if
     given, is called after every iteration with (iteration, T_target_source, fitness,
     inlier_rmse); ICP then runs one open3d iteration at a time (the same steps; the KISS-ICP
     method reports its final pose only). A level ends after ``max_iterations``, or once an
@@ -235,10 +234,8 @@ def _kiss_align(src: FloatArray, tgt: FloatArray, init: FloatArray, voxel: float
     reg = Registration(cfg.registration.max_num_iterations, cfg.registration.convergence_criterion,
                        cfg.registration.max_num_threads)
     # Sophus aborts the process on a rotation orthogonal to less than about 1e-10 (the pose of a
-    # text file is 1e-7 off): it gets the nearest rotation (init is rigid, checked by the caller)
-    u, _, vt = np.linalg.svd(init[:3, :3])
-    guess = np.array(init, dtype=np.float64)
-    guess[:3, :3] = u @ vt
+    # text file is 1e-7 off): it gets the nearest rotation
+    guess = rigid_pose(init, "init")
     pose = reg.align_points_to_map(points=src, voxel_map=vmap, initial_guess=guess,
                                    max_correspondance_distance=dist, kernel=dist / 3.0)
     return np.asarray(pose, dtype=np.float64)

@@ -44,6 +44,8 @@ __all__ = ["Visualizer", "RerunVisualizer", "rerun_visualizer", "check_viewer_ur
 
 log = logging.getLogger(__name__)
 
+_VIEWER_URL_PREFIXES = ("rerun+http://", "rerun+https://", "rerun://")
+
 FloatArray = NDArray[np.float64]
 # (iteration, T_target_source, fitness, inlier_rmse) after each ICP iteration
 IcpCallback = Callable[[int, FloatArray, float, float], None]
@@ -372,7 +374,7 @@ def check_viewer_url(url: str, what: str = "connect", *, timeout: float = 2.0) -
     import socket
     import urllib.parse
 
-    if not url.startswith(("rerun+http://", "rerun+https://", "rerun://")):
+    if not url.startswith(_VIEWER_URL_PREFIXES):
         msg = f"{what} must look like rerun+http://127.0.0.1:9876/proxy, got {url!r}"
         raise InvalidInputError(msg)
     try:
@@ -417,7 +419,7 @@ def rerun_visualizer(*, save: str | Path | None = None, connect: str | None = No
         rec.save(str(path))
     else:
         url = str(connect)
-        if not url.startswith(("rerun+http://", "rerun+https://", "rerun://")):
+        if not url.startswith(_VIEWER_URL_PREFIXES):
             msg = f"rerun URL must look like rerun+http://127.0.0.1:9876/proxy, got {url!r}"
             raise InvalidInputError(msg)
         rec.connect_grpc(url)

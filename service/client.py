@@ -28,7 +28,6 @@ is answered to the caller once: the answer of the attempt that was not refused.
 from __future__ import annotations
 
 import logging
-import math
 import random
 import threading
 import time
@@ -39,6 +38,7 @@ from typing import Any, Literal, Self
 
 import numpy as np
 
+from registration.checks import positive_number
 from registration.errors import InvalidInputError
 from registration.pipeline import RegistrationConfig, RegistrationResult
 
@@ -74,19 +74,6 @@ REFUSED_PAUSE = 0.5
 its own key) comes after the others in :meth:`ServiceView.pick`."""
 MIN_ATTEMPT = 0.05
 """No further attempt is made with less than this many seconds of the caller's timeout left."""
-
-
-def _seconds(value: Any, what: str = "timeout") -> float:
-    """``value`` as a positive, finite number of seconds, else InvalidInputError (zenoh raised
-    its own ValueError for a negative one, and took NaN for negative)."""
-    try:
-        v = float(value)
-    except (TypeError, ValueError, OverflowError):
-        v = math.nan
-    if not (math.isfinite(v) and v > 0):
-        msg = f"{what} must be a positive, finite number of seconds, got {repr(value)[:40]}"
-        raise InvalidInputError(msg)
-    return v
 
 
 def _deadline_ms(timeout: float) -> float:
@@ -302,7 +289,7 @@ class RegistrationClient:
                  health_interval: float = 0.5, seed: int | None = None) -> None:
         self.endpoints = (connect,) if isinstance(connect, str) else tuple(connect)
         self.prefix = check_prefix(prefix)
-        self.timeout = _seconds(timeout)
+        self.timeout = positive_number(timeout, "timeout")
         self.dtype = dtype
         self.spread = spread
         self.health_interval = float(health_interval)
@@ -428,7 +415,7 @@ class RegistrationClient:
         ``Timeout`` error replies, which may come more than once, are not answers. Raises the
         :class:`RemoteError` of an error reply, :class:`ServiceTimeoutError` without answer
         within ``timeout``, :class:`NoServiceError` when nothing serves ``key``."""
-        wait = self.timeout if timeout is None else _seconds(timeout)
+        wait = self.timeout if timeout is None else positive_number(timeout, "timeout")
         t0 = time.monotonic()
         answers = self._answers(key, payload, wait)
         if len(answers) > 1:
@@ -447,7 +434,7 @@ class RegistrationClient:
         own copy of the maps) and return the JSON of the ok answers and the errors of the
         error replies. Raises :class:`ServiceTimeoutError` or :class:`NoServiceError` when
         no answer comes."""
-        wait = self.timeout if timeout is None else _seconds(timeout)
+        wait = self.timeout if timeout is None else positive_number(timeout, "timeout")
         docs: list[dict[str, Any]] = []
         errors: list[ServiceError] = []
         for ok, raw in self._answers(key, payload, wait):
@@ -483,7 +470,7 @@ class RegistrationClient:
             check_map_id(target_map)
         if worker is not None:
             check_instance(worker, "worker")
-        wait = self.timeout if timeout is None else _seconds(timeout)
+        wait = self.timeout if timeout is None else positive_number(timeout, "timeout")
         t_end = time.monotonic() + wait
         rid = request_id if request_id is not None else uuid.uuid4().hex[:16]
         src = _cloud(source, "source")

@@ -548,16 +548,10 @@ def _pose(value: Any, what: str, rid: str | None) -> FloatArray:
           and all(isinstance(r, list) and len(r) == 4 and all(_is_number(v) for v in r) for r in value))
     if not ok:
         raise _fail(f"{what} must be a 4x4 list of numbers (row-major), got {_short(value)}", request_id=rid)
-    t = np.array(value, dtype=np.float64)
-    if not np.isfinite(t).all():
-        raise _fail(f"{what} holds {int((~np.isfinite(t)).sum())} non-finite values", request_id=rid)
-    if np.abs(t[3] - (0.0, 0.0, 0.0, 1.0)).max() > 1e-9:
-        raise _fail(f"{what}: last row is {t[3].tolist()}, expected [0, 0, 0, 1]", request_id=rid)
-    err = float(np.abs(t[:3, :3].T @ t[:3, :3] - np.eye(3)).max())
-    if err > 1e-3 or np.linalg.det(t[:3, :3]) < 0:
-        raise _fail(f"{what}: rotation is not orthonormal (max |R^T R - I| = {err:.3g}, tolerance 0.001) "
-                    f"or is a reflection", request_id=rid)
-    return t
+    try:
+        return rigid_pose(value, what)  # finite, last row [0 0 0 1], orthonormal to 1e-3, no reflection
+    except InvalidInputError as exc:
+        raise _fail(str(exc), request_id=rid) from None
 
 
 def _short(value: Any) -> str:
