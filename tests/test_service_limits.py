@@ -80,7 +80,9 @@ def test_deadline_passes_during_the_work_and_the_stuck_worker_is_restarted(clien
     assert wait_for(lambda: client.health()["workers_alive"] == 1, 30.0)
     src, tgt, t_true = synthetic_pair()
     assert_pose_close(client.register(src, tgt).transformation, t_true, 1.0, 0.1)
-    assert client.workers() == service.worker_ids  # the token is back
+    # the token is back: declared before the worker served that request, seen by the client's
+    # liveliness query once it has travelled (it once failed, read at once, in a fresh clone's run)
+    assert wait_for(lambda: client.workers() == sorted(service.worker_ids), 10.0), client.workers()
 
 
 def test_a_worker_that_dies_is_answered_internal_and_restarted(client: RegistrationClient, service: Any) -> None:
