@@ -13,8 +13,9 @@ a vertex element or without x/y/z properties all raise :class:`InvalidInputError
 path and the numbers involved. What a header declares (points, header and record lengths, LAS
 record counts, LAZ chunk sizes, chunk tables and layers) is checked against the file's size
 before anything is allocated for it, so a few hundred bytes claiming 10^11 points are refused
-at once. The exception is a LAZ file's point count, which compression keeps from bounding:
-laspy allocates it before decompressing (a count beyond memory is refused as unreadable).
+at once. A LAZ file's point count, which compression keeps from bounding exactly, is refused
+when its points would decompress to more than 10000 times the file's size (lazrs compresses one
+point repeated about 3000 times, uniformly random points 3 to 5 times).
 
 Every point the file holds is returned, in file order, in the file's own frame. Nothing is
 dropped silently: rows whose coordinates are NaN or infinite (e.g. the invalid pixels of an
@@ -33,6 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO
 
+import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -321,33 +323,72 @@ def _ply_vertex(path: Path, elements: list[_PlyElement]) -> tuple[int, list[int]
     return vi, [props.index(c) for c in ("x", "y", "z")]
 
 
+@numba.njit(cache=True, nogil=True)
+def _walk_list_rows(data: NDArray[np.uint8], pos: int, rows: int, sizes: NDArray[np.int64],
+                    items: NDArray[np.int64], signed: NDArray[np.bool_],
+                    big: bool) -> tuple[int, int, int, int]:
+    """Walk ``rows`` rows of a binary PLY element from byte ``pos`` of ``data``. Property ``k`` of
+    a row is a scalar of ``sizes[k]`` bytes when ``items[k]`` < 0, else a list: a count of
+    ``sizes[k]`` bytes (``signed[k]``: two's complement; ``big``: big endian), then that many
+    items of ``items[k]`` bytes each.
+
+    Returns ``(end, row, prop, count)``: ``end`` >= 0 is the byte just past the last row; -1: the
+    data ends inside row ``row`` (at property ``prop``); -2: property ``prop`` of row ``row`` is a
+    list of ``count`` < 0 items. A count's items are not read, so a walk takes as many steps as
+    the file has bytes at most."""
+    end = data.shape[0]
+    for row in range(rows):
+        for k in range(sizes.shape[0]):
+            size = sizes[k]
+            if pos + size > end:
+                return -1, row, k, 0
+            if items[k] < 0:
+                pos += size
+                continue
+            count = np.int64(0)
+            for b in range(size):  # the count's bytes, least significant first
+                byte = data[pos + size - 1 - b] if big else data[pos + b]
+                count |= np.int64(byte) << (8 * b)
+            if signed[k] and count >= np.int64(1) << (8 * size - 1):
+                count -= np.int64(1) << (8 * size)
+            if count < 0:  # a signed count: it would step back into the header
+                return -2, row, k, count
+            pos += size + count * items[k]
+            if pos > end:
+                return -1, row, k, 0
+    return pos, 0, 0, 0
+
+
 def _skip_binary_element(path: Path, element: _PlyElement, data: bytes, pos: int, endian: str) -> int:
     """Byte offset just past ``element`` in a binary body starting at ``pos``."""
-    truncated = (f"{path}: the file ends inside element {element.name!r} (declared {element.count} rows), "
-                 f"before the vertices")
+    # the rows must fit in the file even at their shortest (scalars and list counts, every list
+    # empty), before anything is walked
+    least = sum(np.dtype(p.count_dtype or p.dtype).itemsize for p in element.props)
+    avail = len(data) - pos
+    if element.count * least > avail:
+        lists = " at least" if any(p.count_dtype is not None for p in element.props) else ""
+        msg = (f"{path}: header declares {element.count} rows of element {element.name!r} ({least} bytes "
+               f"each{lists}, {element.count * least} bytes), but the file holds {avail} bytes from byte "
+               f"{pos} on, before the vertices")
+        raise InvalidInputError(msg)
     if all(p.count_dtype is None for p in element.props):
-        end = pos + element.count * sum(np.dtype(p.dtype).itemsize for p in element.props)
-        if end > len(data):
-            raise InvalidInputError(truncated)
-        return end
-    for row in range(element.count):
-        for p in element.props:
-            item = np.dtype(p.dtype).itemsize
-            if p.count_dtype is None:
-                pos += item
-                continue
-            size = np.dtype(p.count_dtype).itemsize
-            if pos + size > len(data):
-                raise InvalidInputError(truncated)
-            (n,) = struct.unpack_from(endian + np.dtype(p.count_dtype).char, data, pos)
-            if n < 0:  # a signed count: it would step back into the header
-                msg = (f"{path}: element {element.name!r} row {row}: list property {p.name!r} "
-                       f"declares {n} items")
-                raise InvalidInputError(msg)
-            pos += size + int(n) * item
-    if pos > len(data):
-        raise InvalidInputError(truncated)
-    return pos
+        return pos + element.count * least
+    sizes = np.array([np.dtype(p.count_dtype or p.dtype).itemsize for p in element.props], dtype=np.int64)
+    items = np.array([-1 if p.count_dtype is None else np.dtype(p.dtype).itemsize for p in element.props],
+                     dtype=np.int64)
+    signed = np.array([p.count_dtype is not None and np.dtype(p.count_dtype).kind == "i"
+                       for p in element.props], dtype=np.bool_)
+    end, row, k, count = _walk_list_rows(np.frombuffer(data, dtype=np.uint8), pos, element.count,
+                                         sizes, items, signed, endian == ">")
+    if end == -2:
+        msg = (f"{path}: element {element.name!r} row {row}: list property {element.props[k].name!r} "
+               f"declares {count} items")
+        raise InvalidInputError(msg)
+    if end < 0:
+        msg = (f"{path}: the file ends inside element {element.name!r} (declared {element.count} rows), "
+               f"before the vertices: row {row} runs past its {len(data)} bytes")
+        raise InvalidInputError(msg)
+    return int(end)
 
 
 def _read_ply(path: Path, data: bytes) -> NDArray[np.float64]:
@@ -583,6 +624,10 @@ def _read_pcd(path: Path, data: bytes) -> NDArray[np.float64]:
 _LAS_VLR_HEADER = 54  # bytes of a variable-length record's header
 _LAS_EVLR_HEADER = 60  # bytes of an extended one's
 _LAZ_MAX_CHUNK = 2**24  # points per LAZ chunk accepted (LASzip writes 50000)
+# decompressed size of a LAZ file's points accepted, in multiples of the file's size: lazrs
+# stores one point repeated a million times in 1/2800 of its LAS size (formats 0, 3 and 6; 1/2900
+# for 10 million), uniformly random points in 1/3 to 1/5
+_LAZ_MAX_RATIO = 10_000
 # layers of each LAZ 1.4 item type in a layered chunk (Byte14: one per extra byte)
 _LAZ_LAYERS = {10: 9, 11: 1, 12: 2, 13: 1}
 
@@ -594,14 +639,15 @@ def _library_failure(exc: BaseException) -> bool:
     return isinstance(exc, Exception) or type(exc).__name__ == "PanicException"
 
 
-def _check_las_records(path: Path, laz: bool) -> None:
+def _check_las_records(path: Path, laz: bool) -> tuple[int, int] | None:
     """Refuse a LAS/LAZ header whose counts cannot fit in the file, before laspy reads it: laspy
     reads as many (extended) variable-length records as the header declares, past the end of the
-    file if need be (a count of 4 billion takes hours)."""
+    file if need be (a count of 4 billion takes hours). For a LAZ file of fixed-size chunks,
+    (chunks, points per chunk) of its chunk table, else None."""
     size = path.stat().st_size
     head = _read_head(path, 247)
     if len(head) < 104 or not head.startswith(b"LASF"):
-        return  # laspy says what is wrong with it
+        return None  # laspy says what is wrong with it
     head = head.ljust(247, b"\0")  # laspy reads a truncated header's fields as if zero-padded
     header_size, points_at, nvlr = struct.unpack_from("<HII", head, 94)
     if nvlr * _LAS_VLR_HEADER > size - min(header_size, size):
@@ -614,17 +660,19 @@ def _check_las_records(path: Path, laz: bool) -> None:
             msg = (f"{path}: header declares {nevlr} extended variable-length records from byte {start} "
                    f"({_LAS_EVLR_HEADER} bytes each at least), but the file holds {size} bytes")
             raise InvalidInputError(msg)
-    if laz:
-        with path.open("rb") as fh:
-            _check_laz_chunks(path, fh, size, header_size, points_at, nvlr)
+    if not laz:
+        return None
+    with path.open("rb") as fh:
+        return _check_laz_chunks(path, fh, size, header_size, points_at, nvlr)
 
 
 def _check_laz_chunks(path: Path, fh: BinaryIO, size: int, header_size: int, points_at: int,
-                      nvlr: int) -> None:
+                      nvlr: int) -> tuple[int, int] | None:
     """Refuse the LAZ sizes lazrs allocates before it reads what they describe (the process
     aborts when the allocation fails): the chunk size of the laszip VLR (2^32 points), the count
     of the chunk table (2^30 entries of 16 bytes), and in LAZ 1.4 layered chunks the byte sizes
-    of the layers (2^31 bytes, filled)."""
+    of the layers (2^31 bytes, filled). Returns (chunks, points per chunk) when the chunks have
+    a fixed size, else None."""
     record = b""
     pos = header_size
     for _ in range(nvlr):
@@ -637,7 +685,7 @@ def _check_laz_chunks(path: Path, fh: BinaryIO, size: int, header_size: int, poi
             record = fh.read(length)
         pos += _LAS_VLR_HEADER + length
     if len(record) < 34 or points_at + 8 > size:
-        return  # lazrs says what is wrong with it
+        return None  # lazrs says what is wrong with it
     # the record: compressor u16 (2 pointwise, 3 layered: lazrs goes by the items), coder u16, version u8 u8 u16, options u32, chunk size u32 (at 12),
     # special EVLRs i64 i64, item count u16 (at 32), items (type u16, size u16, version u16)
     (chunk,) = struct.unpack_from("<I", record, 12)
@@ -652,17 +700,18 @@ def _check_laz_chunks(path: Path, fh: BinaryIO, size: int, header_size: int, poi
         fh.seek(size - 8)
         (table_at,) = struct.unpack("<q", fh.read(8))
     if not 0 <= table_at <= size - 8:
-        return
+        return None
     fh.seek(table_at)
     _, chunks = struct.unpack("<II", fh.read(8))
     if chunks > size:  # a chunk takes a byte of the file at least (its first point is stored whole)
         msg = (f"{path}: the LAZ chunk table at byte {table_at} declares {chunks} chunks, more than the "
                f"file's {size} bytes can hold")
         raise InvalidInputError(msg)
+    capacity = (int(chunks), int(chunk)) if chunk != 0xFFFFFFFF else None
     layout = [struct.unpack_from("<HH", record, 34 + 6 * k) for k in range(items)
               if 40 + 6 * k <= len(record)]
     if len(layout) != items or any(t not in _LAZ_LAYERS and t != 14 for t, _ in layout):
-        return  # not LAZ 1.4 items (layered whatever the compressor field says), or items lazrs refuses
+        return capacity  # not LAZ 1.4 items (layered whatever the compressor field says), or items lazrs refuses
     layers = sum(_LAZ_LAYERS.get(t, s) for t, s in layout)
     first_point = sum(s for _, s in layout)
     try:
@@ -672,7 +721,7 @@ def _check_laz_chunks(path: Path, fh: BinaryIO, size: int, header_size: int, poi
         table = lazrs.read_chunk_table(fh, lazrs.LazVlr(record))
     except BaseException as exc:  # lazrs refuses the table (or is not the backend): laspy will say so
         if _library_failure(exc):
-            return
+            return capacity
         raise
     start = points_at + 8
     for k, (_, nbytes) in enumerate(table):  # a chunk: its first point, a u32 point count, layer sizes
@@ -683,6 +732,33 @@ def _check_laz_chunks(path: Path, fh: BinaryIO, size: int, header_size: int, poi
                    f"but the file holds {size} bytes")
             raise InvalidInputError(msg)
         start += nbytes
+    return capacity
+
+
+def _check_point_count(path: Path, laz: bool, declared: int, record: int, start: int,
+                       chunking: tuple[int, int] | None = None) -> None:
+    """Refuse a declared point count the file cannot hold, before laspy allocates (and zeroes)
+    ``declared * record`` bytes for it: LAS point records must all be in the file; LAZ ones must
+    fit in the ``chunking`` (chunks, points per chunk) of the chunk table when it is known, and
+    not decompress to more than :data:`_LAZ_MAX_RATIO` times the file's size."""
+    size = path.stat().st_size
+    need = declared * record
+    if laz and chunking is not None and declared > chunking[0] * chunking[1]:
+        msg = (f"{path}: header declares {declared} points, but its chunk table holds {chunking[0]} chunks "
+               f"of {chunking[1]} points ({chunking[0] * chunking[1]} at most)")
+        raise InvalidInputError(msg)
+    if not laz:
+        avail = size - start
+        if avail < need:
+            msg = (f"{path}: header declares {declared} points, file holds {max(avail, 0) // record} "
+                   f"({avail} bytes of point records at {record} bytes each, need {need})")
+            raise InvalidInputError(msg)
+    elif need > _LAZ_MAX_RATIO * size:
+        msg = (f"{path}: header declares {declared} points of {record} bytes ({need} bytes decompressed), "
+               f"more than {_LAZ_MAX_RATIO} times the file's {size} bytes (at most "
+               f"{_LAZ_MAX_RATIO * size // record} points; LAZ compresses a point repeated "
+               f"throughout about 3000 times)")
+        raise InvalidInputError(msg)
 
 
 def _read_las(path: Path) -> NDArray[np.float64]:
@@ -698,18 +774,13 @@ def _read_las(path: Path) -> NDArray[np.float64]:
     if laz and not laspy.LazBackend.detect_available():
         msg = f"{path}: reading .laz needs a LAZ backend for laspy: pip install lazrs"
         raise InvalidInputError(msg)
-    _check_las_records(path, laz)
+    chunking = _check_las_records(path, laz)
     try:
         with laspy.open(path) as reader:
             declared = int(reader.header.point_count)
-            if not laz:  # uncompressed: the point records must all be there
-                start, size = int(reader.header.offset_to_point_data), int(reader.header.point_format.size)
-                avail = path.stat().st_size - start
-                if avail < declared * size:
-                    msg = (f"{path}: header declares {declared} points, file holds {max(avail, 0) // size} "
-                           f"({avail} bytes of point records at {size} bytes each, need {declared * size})")
-                    raise InvalidInputError(msg)
-            las = reader.read()
+            _check_point_count(path, laz, declared, int(reader.header.point_format.size),
+                               int(reader.header.offset_to_point_data), chunking)
+            las = reader.read()  # allocates the declared count's records, then fills them
     except InvalidInputError:
         raise
     except BaseException as exc:  # laspy raises LaspyException, ValueError, struct.error, ... for bad files

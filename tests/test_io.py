@@ -6,6 +6,7 @@ import struct
 import sys
 import warnings
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import open3d as o3d
@@ -143,6 +144,80 @@ def test_ply_keeps_non_finite_rows(tmp_path: Path) -> None:
     q.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
                   b"property float z\nend_header\n1 2 3\nnan 0 0\ninf -inf 1\n")
     np.testing.assert_array_equal(read_points(q), pts)
+
+
+def _ply_faces_first(fmt: str, count_type: str, faces: np.ndarray, verts: np.ndarray) -> bytes:
+    """A binary PLY of ``faces`` (F, 3) triangles (a list of ``count_type`` counts of int) before
+    ``verts`` (V, 3) stored as double: the layout of a mesh whose vertices come last."""
+    e = "<" if fmt == "binary_little_endian" else ">"
+    count = {"uchar": "u1", "int": "i4"}[count_type]
+    head = (f"ply\nformat {fmt} 1.0\nelement face {len(faces)}\n"
+            f"property list {count_type} int vertex_indices\nelement vertex {len(verts)}\n"
+            "property double x\nproperty double y\nproperty double z\nend_header\n").encode()
+    rows = np.empty(len(faces), dtype=[("n", e + count), ("v", e + "i4", (3,))])
+    rows["n"] = 3
+    rows["v"] = faces
+    return head + rows.tobytes() + verts.astype(e + "f8").tobytes()
+
+
+@pytest.mark.parametrize(("fmt", "count_type"),
+                         [("binary_little_endian", "uchar"), ("binary_big_endian", "int")])
+def test_ply_many_faces_before_the_vertices_are_skipped(tmp_path: Path, fmt: str, count_type: str) -> None:
+    """300,000 triangles before 1000 vertices are walked by the compiled loop and the vertices
+    read exactly. (Speed is not asserted here: measured, 3 million such rows took 5 to 9 s in
+    the Python loop this replaced, and 0.07-0.09 s compiled.)"""
+    rng = np.random.default_rng(5)
+    verts = rng.normal(size=(1000, 3))
+    p = tmp_path / "mesh.ply"
+    p.write_bytes(_ply_faces_first(fmt, count_type, rng.integers(0, 1000, size=(300_000, 3)), verts))
+    np.testing.assert_array_equal(read_points(p), verts)
+
+
+@pytest.mark.parametrize("fmt", ["ascii", "binary_little_endian", "binary_big_endian"])
+def test_ply_lists_of_mixed_lengths_before_the_vertices(tmp_path: Path, fmt: str) -> None:
+    """Faces of 0 to 6 corners (a signed short count), a uchar flag between two lists and a list
+    of uint counts of float texture coordinates, then the vertices, then an edge element."""
+    rng = np.random.default_rng(6)
+    verts = rng.normal(size=(40, 3))
+    corners = rng.integers(0, 7, size=5000)
+    uv = rng.integers(0, 3, size=5000) * 2
+    head = (f"ply\nformat {fmt} 1.0\nelement face {len(corners)}\nproperty list short int vertex_indices\n"
+            "property uchar flag\nproperty list uint float texcoord\n"
+            f"element vertex {len(verts)}\nproperty double x\nproperty double y\nproperty double z\n"
+            "element edge 1\nproperty int a\nproperty int b\nend_header\n").encode()
+    if fmt == "ascii":
+        faces = "".join(f"{c} {' '.join(map(str, range(c)))} {k % 256} {u} {' '.join(['0.5'] * u)}\n"
+                        for k, (c, u) in enumerate(zip(corners, uv)))
+        body = (faces + "".join(f"{x!r} {y!r} {z!r}\n" for x, y, z in verts.tolist()) + "0 1\n").encode()
+    else:
+        e = "<" if fmt == "binary_little_endian" else ">"
+        body = b"".join(struct.pack(f"{e}h{c}iBI{u}f", c, *range(c), k % 256, u, *[0.5] * u)
+                        for k, (c, u) in enumerate(zip(corners, uv)))
+        body += verts.astype(e + "f8").tobytes() + struct.pack(f"{e}ii", 0, 1)
+    p = tmp_path / "mixed_lists.ply"
+    p.write_bytes(head + body)
+    np.testing.assert_array_equal(read_points(p), verts)
+
+
+def test_ply_list_element_larger_than_the_file_is_refused_at_once(tmp_path: Path) -> None:
+    """10^17 faces of a uint count (4 bytes each at least) cannot fit in 40 bytes: refused before
+    a row is walked; a walk would stop at the end of the file anyway, in the second row here."""
+    head = (b"ply\nformat binary_little_endian 1.0\nelement face 100000000000000000\n"
+            b"property list uint int vertex_indices\nelement vertex 1\n" + _XYZ_F4 + b"end_header\n")
+    p = tmp_path / "huge.ply"
+    p.write_bytes(head + struct.pack("<I3i", 3, 0, 0, 0) + bytes(24))
+    at = len(head)
+    with pytest.raises(InvalidInputError,
+                       match=(r"huge.ply: header declares 100000000000000000 rows of element 'face' "
+                              r"\(4 bytes each at least, 400000000000000000 bytes\), but the file holds "
+                              rf"40 bytes from byte {at} on, before the vertices$")):
+        read_points(p)
+    three = head.replace(b"100000000000000000", b"3") + struct.pack("<I3iI", 3, 0, 0, 0, 7) + bytes(8)
+    p.write_bytes(three)  # 3 rows of 4 bytes fit in 28; the second's 7 items do not
+    with pytest.raises(InvalidInputError,
+                       match=(r"the file ends inside element 'face' \(declared 3 rows\), before the "
+                              rf"vertices: row 1 runs past its {len(three)} bytes$")):
+        read_points(p)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -420,6 +495,91 @@ def test_las_truncated(tmp_path: Path, cut: int, pattern: str) -> None:
     (tmp_path / "cut.las").write_bytes((tmp_path / "a.las").read_bytes()[:-cut])
     with pytest.raises(InvalidInputError, match=pattern):
         read_points(tmp_path / "cut.las")
+
+
+def _laspy_or_skip(laz: bool) -> Any:
+    """laspy, with a LAZ backend when ``laz``; the test skips, saying what is missing, without."""
+    try:
+        import laspy
+    except ImportError:
+        pytest.skip("laspy is not installed (the optional dependency: pip install laspy lazrs)")
+    if laz and not laspy.LazBackend.detect_available():
+        pytest.skip("laspy has no LAZ backend installed (pip install lazrs)")
+    return laspy
+
+
+def _las_claiming(path: Path, version: str, point_format: int, count: int, n: int = 10) -> int:
+    """Write ``n`` points with laspy (LAS or LAZ by the suffix), then patch the header's point
+    count to ``count``: the 32-bit field at byte 107, and in LAS 1.4 the 64-bit one at byte 247
+    (the 32-bit one is 0 there for formats 6 and up). Returns the point record length."""
+    laspy = _laspy_or_skip(path.suffix == ".laz")
+    las = laspy.LasData(laspy.LasHeader(point_format=point_format, version=version))
+    las.X = las.Y = las.Z = np.arange(n, dtype=np.int32)
+    las.write(str(path))
+    data = bytearray(path.read_bytes())
+    if version == "1.4":
+        struct.pack_into("<Q", data, 247, count)
+        struct.pack_into("<I", data, 107, 0)
+    else:
+        struct.pack_into("<I", data, 107, count)
+    path.write_bytes(bytes(data))
+    return int(las.header.point_format.size)
+
+
+@pytest.mark.parametrize(("version", "point_format", "count"), [("1.2", 3, 2**32 - 1), ("1.4", 6, 10**15)])
+def test_las_point_count_beyond_the_file(tmp_path: Path, version: str, point_format: int, count: int) -> None:
+    p = tmp_path / "a.las"
+    record = _las_claiming(p, version, point_format, count)
+    with pytest.raises(InvalidInputError,
+                       match=(rf"a.las: header declares {count} points, file holds 10 \({10 * record} "
+                              rf"bytes of point records at {record} bytes each, need {count * record}\)$")):
+        read_points(p)
+
+
+@pytest.mark.parametrize(("version", "point_format", "count"),
+                         [("1.2", 3, 2**32 - 1), ("1.2", 0, 50_001), ("1.4", 6, 10**15)])
+def test_laz_point_count_beyond_its_chunk_table_is_refused_before_decompressing(
+        tmp_path: Path, version: str, point_format: int, count: int) -> None:
+    """laspy allocates and zeroes the declared count's records before lazrs decompresses: 10^8
+    points claimed by a 430-byte file took 17 s and 3.4 GB, 2^32 raised MemoryError. Its chunk
+    table (one chunk of 50000 points, as laspy writes) bounds the count exactly."""
+    p = tmp_path / "a.laz"
+    _las_claiming(p, version, point_format, count)
+    with pytest.raises(InvalidInputError,
+                       match=(rf"a.laz: header declares {count} points, but its chunk table holds 1 chunks "
+                              rf"of 50000 points \(50000 at most\)$")):
+        read_points(p)
+
+
+def test_laz_point_count_beyond_any_compression_is_refused_before_decompressing(tmp_path: Path) -> None:
+    """With chunks as large as lazrs takes (2^24 points), the chunk table allows 16.7 million
+    points: the count is then bounded by the decompressed size against the file's."""
+    p = tmp_path / "a.laz"
+    count = 10**6
+    record = _las_claiming(p, "1.2", 3, count)
+    data = bytearray(p.read_bytes())
+    (header_size,) = struct.unpack_from("<H", data, 94)
+    assert data[header_size + 2:header_size + 16].rstrip(b"\0") == b"laszip encoded"
+    struct.pack_into("<I", data, header_size + 54 + 12, 2**24)  # the laszip record's chunk size
+    p.write_bytes(bytes(data))
+    size = p.stat().st_size
+    with pytest.raises(InvalidInputError,
+                       match=(rf"a.laz: header declares {count} points of {record} bytes "
+                              rf"\({count * record} bytes decompressed\), more than 10000 times the file's "
+                              rf"{size} bytes \(at most {10000 * size // record} points; ")):
+        read_points(p)
+
+
+def test_laz_of_one_point_repeated_is_within_the_compression_bound(tmp_path: Path) -> None:
+    """The best LASzip compresses (equal points: 2600 times for 300000, 2900 for 10 million)
+    still reads."""
+    laspy = _laspy_or_skip(laz=True)
+    las = laspy.LasData(laspy.LasHeader(point_format=3, version="1.2"))
+    las.X = las.Y = las.Z = np.zeros(300_000, dtype=np.int32)
+    p = tmp_path / "flat.laz"
+    las.write(str(p))
+    assert 300_000 * 34 > 2500 * p.stat().st_size  # compressed more than 2500 times
+    np.testing.assert_array_equal(read_points(p), np.broadcast_to(las.header.offsets, (300_000, 3)))
 
 
 def test_las_garbage(tmp_path: Path) -> None:
