@@ -151,6 +151,13 @@ class ValidationConfig(Settings):
     # raw agreement, except a 50 % 3DMatch crop's (0.89-0.94), which fell to 0.6 of the right
     # pose's fitness under ICP.
     max_rival_ratio: float | None = Field(0.8, gt=0, le=1)
+    # A rival with at least this share of the raw agreement (and far enough away) is refined and
+    # judged by its fitness against max_rival_ratio; below max_rival_ratio of the raw agreement it
+    # must also keep this share of the accepted pose's inliers after ICP (at max_rival_ratio or
+    # above: only the strong rivals are refined, as before 0.5 was the default). A cube's 24 turns split
+    # the matches among them: its best rival had 0.61-0.77 of the raw agreement, and kept all of
+    # the fitness and 0.81 and more of the inliers
+    rival_refine_ratio: float = Field(0.5, gt=0, le=1)
     rival_separation: float = Field(3.0, gt=0)  # voxels of the scale the estimate came from
 
 
@@ -816,7 +823,13 @@ def _hypothesis(level: _Scale, fine: _Scale, cfg: RegistrationConfig, timings: d
                 # simulated street's twin 5.9 m along it kept 0.98 of the fitness but 0.66 of the
                 # inliers, another street's rival 0.87 of the fitness at 0.295, and the wrong pose
                 # of each pair was trusted while the rival had to pass both)
-                rival["ambiguous"] = bool(fit_r >= val.max_rival_ratio * fit)
+                ambiguous = fit_r >= val.max_rival_ratio * fit
+                if rival["ratio"] < val.max_rival_ratio:
+                    # a weaker rival by its raw agreement must keep the features' support too: a
+                    # cube's turns, which split the matches, kept 0.81-1.0 of the inliers; a
+                    # simulated street seen turned by 174 degrees, 0.2 (and 0.92 of the fitness)
+                    ambiguous = ambiguous and inliers_r >= val.rival_refine_ratio * final_inliers
+                rival["ambiguous"] = bool(ambiguous)
             diag["rival"] = rival
             checks["unambiguous"] = not rival["ambiguous"]
     diag["checks"] = checks
@@ -859,7 +872,8 @@ def _rival(src_d: FloatArray, tgt_d: FloatArray, corr: Correspondences, t_glob: 
     gcfg, val = cfg.global_, cfg.validation
     assert val.max_rival_ratio is not None
     rest = np.flatnonzero(~explained)
-    need = val.max_rival_ratio * glob.num_inliers
+    gate = min(val.rival_refine_ratio, val.max_rival_ratio)  # a rival worth refining
+    need = gate * glob.num_inliers
     if rest.size < max(need, 3):
         return None
     others = corr.subset(rest)
@@ -867,11 +881,11 @@ def _rival(src_d: FloatArray, tgt_d: FloatArray, corr: Correspondences, t_glob: 
     sampler = gcfg.sampler
     if glob.sampler == "UniformSampler" and gcfg.sampler in ("auto", "uniform"):
         # The accepted pose came from uniform samples. A rival worth the name explains at least
-        # max_rival_ratio of its inliers among fewer correspondences, so uniform samples find it
-        # within 1 / max_rival_ratio^3 times the samples the accepted pose took (about 2x), at
-        # the same confidence: no compatibility graph is needed (10 of 20 ms on KITTI).
+        # that share (gate) of its inliers among fewer correspondences, so uniform samples find
+        # it within 1 / gate^3 times the samples the accepted pose took (8x at 0.5), at the
+        # same confidence: no compatibility graph is needed (10 of 20 ms on KITTI).
         sampler = "uniform"
-        budget = max(math.ceil(glob.num_iterations / val.max_rival_ratio**3), 1000)
+        budget = max(math.ceil(glob.num_iterations / gate**3), 1000)
     try:
         found = _estimate(src_d, tgt_d, others, voxel, cfg, sampler=sampler, max_iterations=budget)
     except (NoConsensusError, InvalidInputError):
@@ -886,7 +900,7 @@ def _rival(src_d: FloatArray, tgt_d: FloatArray, corr: Correspondences, t_glob: 
     ratio = found.num_inliers / max(glob.num_inliers, 1)
     apart = rotation > val.max_refine_rotation_deg or shift > val.rival_separation * voxel
     return {"inliers": int(found.num_inliers), "ratio": round(float(ratio), 4), "rotation_deg": round(rotation, 3),
-            "shift": round(shift, 4), "ambiguous": bool(apart and ratio >= val.max_rival_ratio),
+            "shift": round(shift, 4), "ambiguous": bool(apart and ratio >= gate),
             "transformation": t_rival}
 
 

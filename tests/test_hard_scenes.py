@@ -78,6 +78,34 @@ def test_a_twofold_symmetric_scene_is_ambiguous() -> None:
     assert "unambiguous" in res.diagnostics["failure"]
 
 
+def test_two_samples_of_one_cube_are_not_trusted() -> None:
+    """Two random samples of one 10 m cube of points: any of its 24 turns explains them as well
+    as the truth, and the matches split among them. Before the weaker rivals were refined, 3 of
+    these 8 were trusted at a turn of 120 or 177 degrees."""
+    trusted = []
+    for seed in range(8):
+        rng = np.random.default_rng(seed)
+        res = register(rng.uniform(0, 10, (3000, 3)), rng.uniform(0, 10, (3000, 3)), RegistrationConfig(seed=0))
+        _finite(res)
+        if res.success:
+            trusted.append((seed, _errors(np.asarray(res.transformation), np.eye(4))))
+    assert not trusted, trusted
+
+
+def test_the_weaker_rivals_are_what_refuse_the_cube() -> None:
+    """With rival_refine_ratio at max_rival_ratio or above, only rivals with that share of the
+    raw agreement are refined, as before it was 0.5: then the cube's turn is trusted."""
+    rng = np.random.default_rng(2)
+    a, b = rng.uniform(0, 10, (3000, 3)), rng.uniform(0, 10, (3000, 3))
+    res = register(a, b, RegistrationConfig(seed=0))
+    failures = [str(x.get("failure")) for a in res.diagnostics["attempts"] for x in (a, *a.get("rejected_poses", ()))]
+    assert not res.success and any("unambiguous" in f for f in failures), failures
+    strong = register(a, b, RegistrationConfig(seed=0, validation={"rival_refine_ratio": 1.0}))
+    rivals = [x["rival"] for x in strong.diagnostics["attempts"] if "rival" in x]
+    assert strong.success, (strong.diagnostics.get("failure"), rivals)
+    assert rivals and all(r["ratio"] < 0.8 and "refined_fitness" not in r for r in rivals), rivals
+
+
 def test_the_rival_check_can_be_turned_off() -> None:
     """Without it the same symmetric scene gets one of its two turns, trusted."""
     from registration import RegistrationConfig
