@@ -366,11 +366,18 @@ class RerunVisualizer(Visualizer):
         self.recording.disconnect()
 
 
+# An HTTP/2 client's connection preface and an empty SETTINGS frame (RFC 9113, 3.4 and 6.5): a
+# viewer's gRPC server answers with a SETTINGS frame of its own
+_H2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + b"\x00\x00\x00\x04\x00\x00\x00\x00\x00"
+
+
 def check_viewer_url(url: str, what: str = "connect", *, timeout: float = 2.0) -> None:
-    """Raise :class:`InvalidInputError` for a rerun viewer URL that is malformed or where nothing
-    listens (a TCP connection within ``timeout`` seconds, when the URL gives a port): rerun
-    itself keeps retrying for 7 s, then fails the recording. Something listening that is not a
-    viewer passes; rerun may then wait on it when the recording ends."""
+    """Raise :class:`InvalidInputError` for a rerun viewer URL that is malformed, where nothing
+    listens, or where what listens does not answer as a viewer's gRPC server does (an HTTP/2
+    SETTINGS frame within ``timeout`` seconds), when the URL gives a port. Rerun itself keeps
+    retrying an absent viewer for 7 s, then fails the recording; on a listener that is not a
+    viewer (an HTTP/1 server, a port that only accepts) it waited for ever when the recording
+    ended."""
     import socket
     import urllib.parse
 
@@ -386,12 +393,30 @@ def check_viewer_url(url: str, what: str = "connect", *, timeout: float = 2.0) -
     if not host:
         msg = f"{what} {url}: no host in the URL"
         raise InvalidInputError(msg)
-    if port is not None:  # without one, rerun picks it: the recording's own errors tell
+    if port is None:  # rerun picks it: the recording's own errors tell
+        return
+    try:
+        conn = socket.create_connection((host, port), timeout=timeout)
+    except OSError as exc:
+        msg = f"{what} {url}: no rerun viewer answers there ({exc.strerror or exc})"
+        raise InvalidInputError(msg) from None
+    head = b""
+    with conn:
         try:
-            socket.create_connection((host, port), timeout=timeout).close()
-        except OSError as exc:
-            msg = f"{what} {url}: no rerun viewer answers there ({exc.strerror or exc})"
-            raise InvalidInputError(msg) from None
+            conn.sendall(_H2_PREFACE)
+            while len(head) < 9:
+                got = conn.recv(9 - len(head))
+                if not got:
+                    break
+                head += got
+        except OSError:  # a timeout, a reset: what was read says
+            pass
+    # a frame header: 24-bit length, type 4 (SETTINGS), flags, stream 0
+    if len(head) < 9 or head[3] != 4 or head[5:9] != b"\x00\x00\x00\x00":
+        said = "nothing" if not head else repr(head[:9])
+        msg = (f"{what} {url}: something listens there but is not a rerun viewer "
+               f"(it answered an HTTP/2 greeting with {said} within {timeout:g} s)")
+        raise InvalidInputError(msg)
 
 
 def rerun_visualizer(*, save: str | Path | None = None, connect: str | None = None,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -19,7 +20,7 @@ import numpy as np
 import pytest
 
 from registration import InvalidInputError, RegistrationConfig, register, synthetic
-from registration.visualize import RerunVisualizer, Visualizer, rerun_visualizer
+from registration.visualize import RerunVisualizer, Visualizer, check_viewer_url, rerun_visualizer
 
 RERUN = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
 
@@ -179,6 +180,7 @@ def test_streams_to_a_live_viewer_server(tmp_path: Path) -> None:
         else:
             pytest.fail(f"rerun did not listen on 127.0.0.1:{port}")
         url = f"rerun+http://127.0.0.1:{port}/proxy"
+        check_viewer_url(url)  # a real viewer passes the check the CLI makes before any work
         # the logging side in its own process, as a robot or `scanreg align` would be: the
         # server ends the stream it hands to `rerun download` once its logger has gone
         src, tgt = _pair(3)
@@ -225,6 +227,40 @@ def test_streams_to_a_live_viewer_server(tmp_path: Path) -> None:
         _end_group(server)
         server_log.close()
     assert not _alive_with(f"--port {port}"), "the rerun server outlived the test"
+
+
+@pytest.mark.parametrize("answer", [None, b"HTTP/1.0 400 Bad request\r\n\r\n"], ids=["silent", "http1"])
+def test_a_listener_that_is_not_a_viewer_is_refused(answer: bytes | None) -> None:
+    """A port that accepts and stays silent, or answers as an HTTP/1 server, is not a viewer:
+    rerun's disconnect waited on such a one for ever. The check names what it answered."""
+    import threading
+
+    with socket.socket() as srv:
+        srv.bind(("127.0.0.1", 0))
+        srv.listen()
+        port = srv.getsockname()[1]
+        done = threading.Event()
+
+        def serve() -> None:
+            conn, _ = srv.accept()
+            with conn:
+                conn.recv(64)
+                if answer is not None:
+                    conn.sendall(answer)
+                done.wait(5)
+
+        th = threading.Thread(target=serve, daemon=True)
+        th.start()
+        url = f"rerun+http://127.0.0.1:{port}/proxy"
+        said = "nothing" if answer is None else re.escape(repr(answer[:9]))
+        t0 = time.monotonic()
+        try:
+            with pytest.raises(InvalidInputError, match=f"not a rerun viewer .*answered .*with {said} within 0.5 s"):
+                check_viewer_url(url, timeout=0.5)
+        finally:
+            done.set()
+            th.join(5)
+        assert time.monotonic() - t0 < 3.0
 
 
 def _end_group(proc: subprocess.Popen[bytes]) -> None:
