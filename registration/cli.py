@@ -13,7 +13,7 @@ import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import typer
@@ -262,8 +262,9 @@ def demo(
         table.add_column(col)
     simulated: list[str] = []
     with _recording(rerun, rerun_connect) as vis:
-        for i, (label, env, baseline, noise) in enumerate((("street, 10 m apart", "outdoor", 10.0, 0.02),
-                                                           ("room, 1 m apart", "indoor", 1.0, 0.005))):
+        scenes: tuple[tuple[str, Literal["outdoor", "indoor"], float, float], ...] = (
+            ("street, 10 m apart", "outdoor", 10.0, 0.02), ("room, 1 m apart", "indoor", 1.0, 0.005))
+        for i, (label, env, baseline, noise) in enumerate(scenes):
             t_sim = time.perf_counter()
             pair = simulated_pair(seed + i, environment=env, baseline=baseline, noise=noise)
             t_sim = time.perf_counter() - t_sim

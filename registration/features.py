@@ -93,8 +93,9 @@ def compute_fpfh(points: Any, normals: Any, radius: float, max_nn: int = 100,
     rad = positive_number(radius, "radius")
     max_nn = integer_at_least(max_nn, "max_nn")
 
-    cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(pts))
-    cloud.point.normals = o3d.core.Tensor(nrm)
+    # (open3d's stubs have no overload for an array alone)
+    cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(pts))  # type: ignore[call-overload]
+    cloud.point.normals = o3d.core.Tensor(nrm)  # type: ignore[call-overload]
     if indices is None:
         feats = o3d.t.pipelines.registration.compute_fpfh_feature(cloud, max_nn=int(max_nn), radius=rad)
     else:
@@ -104,7 +105,7 @@ def compute_fpfh(points: Any, normals: Any, radius: float, max_nn: int = 100,
             msg = f"indices must be a non-empty 1-D array of integers in [0, {pts.shape[0]})"
             raise InvalidInputError(msg)
         feats = o3d.t.pipelines.registration.compute_fpfh_feature(
-            cloud, max_nn=int(max_nn), radius=rad, indices=o3d.core.Tensor(idx.astype(np.int64)))
+            cloud, max_nn=int(max_nn), radius=rad, indices=o3d.core.Tensor(idx.astype(np.int64)))  # type: ignore[call-overload]
     out = np.ascontiguousarray(feats.numpy(), dtype=np.float32)
     if log.isEnabledFor(logging.DEBUG):
         log.debug("compute_fpfh: %d points, %d without neighbours (all-zero rows)",

@@ -201,7 +201,9 @@ def _best(rows: IntArray, keys: tuple[NDArray[Any], ...], k: int) -> IntArray:
 
 def _graph(src: FloatArray, tgt: FloatArray, tolerance: float) -> tuple[NDArray[np.bool_], IntArray, NDArray[np.int32]]:
     """The dense compatibility matrix and its CSR form, int32 indices (validated input)."""
-    return _compatibility(np.ascontiguousarray(src), np.ascontiguousarray(tgt), float(tolerance))
+    out: tuple[NDArray[np.bool_], IntArray, NDArray[np.int32]] = _compatibility(
+        np.ascontiguousarray(src), np.ascontiguousarray(tgt), float(tolerance))
+    return out
 
 
 @njit(cache=True)
@@ -278,7 +280,7 @@ class _CompatibilityRun:
     has_own_bound = True
     bound_each_batch = True  # the empirical share changes with every batch, not only with the best
 
-    def __init__(self, prob: FloatArray, adjacent: NDArray[np.bool_], indptr: IntArray, indices: IntArray,
+    def __init__(self, prob: FloatArray, adjacent: NDArray[np.bool_], indptr: IntArray, indices: NDArray[np.int32],
                  rng: np.random.Generator, tries: int, members: IntArray) -> None:
         self.prob, self.indptr, self.indices, self.rng, self.tries = prob, indptr, indices, rng, tries
         self.adjacent = adjacent

@@ -352,7 +352,7 @@ def _walk_list_rows(data: NDArray[np.uint8], pos: int, rows: int, sizes: NDArray
             if signed[k] and count >= np.int64(1) << (8 * size - 1):
                 count -= np.int64(1) << (8 * size)
             if count < 0:  # a signed count: it would step back into the header
-                return -2, row, k, count
+                return -2, row, k, int(count)
             pos += size + count * items[k]
             if pos > end:
                 return -1, row, k, 0

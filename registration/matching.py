@@ -220,7 +220,7 @@ class _Index:
         if queries_hint * self.unique.shape[0] <= _BRUTE_FORCE_PAIRS:
             self._rnorm = np.einsum("ij,ij->i", self.unique, self.unique, dtype=np.float64)
         else:
-            self._nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(self.unique))
+            self._nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(self.unique))  # type: ignore[call-overload]
             self._nns.knn_index()
 
     def _search(self, queries: NDArray[np.float32], k: int) -> tuple[IntArray, NDArray[np.float64]]:
@@ -230,7 +230,7 @@ class _Index:
             return self._brute_force(queries, k)
         import open3d as o3d
 
-        idx, d2 = self._nns.knn_search(o3d.core.Tensor(np.ascontiguousarray(queries)), k)
+        idx, d2 = self._nns.knn_search(o3d.core.Tensor(np.ascontiguousarray(queries)), k)  # type: ignore[call-overload]
         return idx.numpy().astype(np.int64), d2.numpy().astype(np.float64)
 
     def _brute_force(self, queries: NDArray[np.float32], k: int) -> tuple[IntArray, NDArray[np.float64]]:

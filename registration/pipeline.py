@@ -276,7 +276,7 @@ class _Scale:
         self._full = {"source": src, "target": tgt}
         self._points: dict[str, FloatArray] = {}
         self._normals: dict[str, FloatArray] = {}
-        self._features: dict[str, FloatArray] = {}
+        self._features: dict[str, NDArray[np.float32]] = {}
         self._target_tree: Any = None
 
     @classmethod
@@ -315,7 +315,7 @@ class _Scale:
                                                    self.fcfg.normal_max_nn, orient_towards=pts.mean(axis=0))
         return self._normals[name]
 
-    def features(self, name: str) -> FloatArray:
+    def features(self, name: str) -> NDArray[np.float32]:
         from .features import compute_fpfh
 
         if name not in self._features:
@@ -734,7 +734,8 @@ class FeatureMatches:
     mutual_matches: int | None = None
 
 
-def match_scan_features(f_src: FloatArray, f_tgt: FloatArray, matching: MatchingConfig | None = None,
+def match_scan_features(f_src: NDArray[np.floating[Any]], f_tgt: NDArray[np.floating[Any]],
+                        matching: MatchingConfig | None = None,
                         max_correspondences: int | None = None) -> FeatureMatches:
     """The matching stage of :func:`register`: the correspondences between the source features
     ``f_src`` (N, 33) and the target's ``f_tgt`` (M, 33), indices into them, as ``matching``
@@ -859,7 +860,8 @@ def _agreeing(src_d: FloatArray, tgt_d: FloatArray, corr: Correspondences, t: Fl
               dist: float) -> NDArray[np.bool_]:
     """Which correspondences ``t`` maps within ``dist`` of their target point."""
     moved = src_d[corr.source_idx] @ t[:3, :3].T + t[:3, 3]
-    return np.linalg.norm(moved - tgt_d[corr.target_idx], axis=1) <= dist
+    close: NDArray[np.bool_] = np.linalg.norm(moved - tgt_d[corr.target_idx], axis=1) <= dist
+    return close
 
 
 def _rival(src_d: FloatArray, tgt_d: FloatArray, corr: Correspondences, t_glob: FloatArray,

@@ -83,7 +83,7 @@ def drop_nonfinite(points: Any) -> tuple[FloatArray, BoolArray]:
         raise InvalidInputError(msg)
     if np.isfinite(arr).all():  # the common case: 0.2 ms for 124,000 points, row-wise 2.7 ms
         return arr.copy(), np.ones(arr.shape[0], dtype=bool)  # a new array, as arr[mask] is
-    mask = np.isfinite(arr).all(axis=1)
+    mask: NDArray[np.bool_] = np.asarray(np.isfinite(arr).all(axis=1))
     kept = int(mask.sum())
     if kept == 0:
         log.warning("drop_nonfinite: all %d points have NaN or inf coordinates", arr.shape[0])
@@ -239,7 +239,7 @@ def estimate_normals(
         if view.shape != (3,) or not np.isfinite(view).all():
             msg = f"orient_towards must be a finite (3,) point or None, got shape {view.shape}"
             raise InvalidInputError(msg)
-    cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(arr))
+    cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(arr))  # type: ignore[call-overload]  # open3d's stubs
     cloud.estimate_normals(max_nn=nn, radius=rad)
     normals = np.array(cloud.point.normals.numpy(), dtype=np.float64)
     if view is not None:

@@ -140,7 +140,7 @@ def room_points(points_per_wall: int, noise: float, *, size: tuple[float, float,
     data = np.vstack(rows)
     lab = np.concatenate(labels)
     perm = rng.permutation(data.shape[0])
-    return Synthetic(np.ascontiguousarray(data[perm]), planes, lab[perm])  # type: ignore[arg-type]
+    return Synthetic(np.ascontiguousarray(data[perm]), planes, lab[perm])
 
 
 def correspondences(n: int, outlier_ratio: float, noise: float, *, extent: float = 5.0,

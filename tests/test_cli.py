@@ -175,6 +175,14 @@ def test_align_rerun_sinks_that_cannot_be_used_are_one_line(align_scans: tuple[P
     url = f"rerun+http://127.0.0.1:{_closed_port()}/proxy"
     _one_error_line(scanreg("align", *pair, "--rerun-connect", url), f"--rerun-connect {url}: no rerun viewer")
     _one_error_line(scanreg("align", *pair, "--rerun-connect", "rerun+http://[::1/proxy"), "not a URL")
+    import socket
+
+    with socket.socket() as silent:  # accepts (the backlog does) and says nothing: rerun hung on it
+        silent.bind(("127.0.0.1", 0))
+        silent.listen()
+        url = f"rerun+http://127.0.0.1:{silent.getsockname()[1]}/proxy"
+        _one_error_line(scanreg("align", *pair, "--rerun-connect", url),
+                        f"--rerun-connect {url}: something listens there but is not a rerun viewer")
 
 
 class _FailingRecording:
@@ -207,11 +215,23 @@ def test_rerun_failures_of_its_own_are_one_line(plane_file: tuple[Path, syntheti
         args += ["--rerun", str(tmp_path / "x.rrd")]
         assert main(args) == 2
     else:
-        with socket.socket() as viewer:  # something listens: the check up front passes
+        import threading
+
+        with socket.socket() as viewer:  # answers as a gRPC server does: the check up front passes
             viewer.bind(("127.0.0.1", 0))
             viewer.listen()
             url = f"rerun+http://127.0.0.1:{viewer.getsockname()[1]}/proxy"
+
+            def settings() -> None:
+                conn, _ = viewer.accept()
+                with conn:
+                    conn.recv(64)
+                    conn.sendall(b"\x00\x00\x00\x04\x00\x00\x00\x00\x00")  # an empty SETTINGS frame
+
+            th = threading.Thread(target=settings, daemon=True)
+            th.start()
             assert main([*args, "--rerun-connect", url]) == 2
+            th.join(5)
     err = capsys.readouterr().err.strip().splitlines()
     sink = f"--rerun {tmp_path / 'x.rrd'}" if fail_on == "create" else f"--rerun-connect {url}"
     assert len(err) == 1 and err[0].startswith(f"scanreg: error: {sink}: "), err

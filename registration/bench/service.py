@@ -309,7 +309,9 @@ def run_service_suite(name: str, data: Path | None, repeats: int, seed: int, cfg
     info = PairInfo(name, dataset, SERVICE_PAIR, int(pair.source.shape[0]), int(pair.target.shape[0]),
                     pair.rot_tol_deg, pair.trans_tol, what)
     voxel = bench.in_process()
-    for phase in (lambda: bench.through_service(voxel), bench.more_workers, bench.behind_a_router):
+    phases: tuple[Callable[[], object], ...] = (lambda: bench.through_service(voxel), bench.more_workers,
+                                                bench.behind_a_router)
+    for phase in phases:
         try:
             phase()
         except Exception as exc:  # noqa: BLE001 - a phase that fails is reported, the others still run

@@ -26,7 +26,7 @@ from numba import njit, prange
 # Open3D's wheel bundles a TBB too old for numba's TBB layer: numba would try it first and
 # warn on every process. OpenMP first, unless the user chose a layer.
 if "NUMBA_THREADING_LAYER" not in os.environ and "NUMBA_THREADING_LAYER_PRIORITY" not in os.environ:
-    numba.config.THREADING_LAYER_PRIORITY = ["omp", "tbb", "workqueue"]
+    numba.config.THREADING_LAYER_PRIORITY = ["omp", "tbb", "workqueue"]  # type: ignore[attr-defined]
 
 # Model kinds.
 LINE2D = 0

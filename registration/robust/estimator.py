@@ -149,7 +149,7 @@ class _Problem:
         """LMedS's inlier bound: 2.5 robust standard deviations from the median residual."""
         n = self.data.shape[0]
         sigma = 1.4826 * (1.0 + 5.0 / max(n - self.model.sample_size, 1)) * math.sqrt(max(median_r2, 0.0))
-        return max(2.5 * sigma, 1e-300)
+        return float(max(2.5 * sigma, 1e-300))
 
     def inlier_bound(self, ev: Evaluation) -> float:
         """The residual bound of an inlier for a model evaluated as ``ev``."""
@@ -163,7 +163,8 @@ class _Problem:
 
 
 def _score_numpy(problem: _Problem, data_eval: FloatArray, params: FloatArray, status: NDArray[np.int8],
-                 verifier: int, sprt: SprtState | None, tdd_idx: NDArray[np.int64]) -> tuple[FloatArray, ...]:
+                 verifier: int, sprt: SprtState | None, tdd_idx: NDArray[np.int64],
+                 ) -> tuple[FloatArray, NDArray[np.int64], NDArray[np.int64], NDArray[np.bool_], FloatArray]:
     """The batch scorer for models without a compiled kernel (same semantics, numpy speed)."""
     b = params.shape[0]
     n = data_eval.shape[0]
@@ -328,7 +329,8 @@ def run_prepared(
             aux = np.empty(b)
             # parallel only for a batch expected to read 131,072 residuals or more (the last batch's
             # reads per drawn sample predict this one's; the choice never changes the numbers)
-            K.score_batch(model.kind, params, status, data_eval, problem.thr_sq, scorer_obj.kernel_id, s,
+            K.score_batch(model.kind, params, status, data_eval, problem.thr_sq,  # type: ignore[no-untyped-call]
+                          scorer_obj.kernel_id, s,
                           problem.sigma_sq, float(problem.dof), problem.nu, vkind, log_a, log_in, log_out,
                           tdd_idx, cost, inl, evaluated, rejected, aux,
                           parallel=b * per_sample >= K.PARALLEL_MIN_BATCH_WORK)

@@ -40,11 +40,17 @@ class Model(Protocol):
     whose ``fit_minimal`` returns ``B * k`` rows; the engine only needs one row per hypothesis.
     """
 
-    name: str
-    sample_size: int
-    num_params: int
-    residual_dof: int
-    kind: int | None
+    # read-only: the models give them as class variables
+    @property
+    def name(self) -> str: ...
+    @property
+    def sample_size(self) -> int: ...
+    @property
+    def num_params(self) -> int: ...
+    @property
+    def residual_dof(self) -> int: ...
+    @property
+    def kind(self) -> int | None: ...
 
     def prepare(self, data: Any) -> FloatArray:
         """Validate ``data`` and return it as a C-contiguous float64 array; raise on bad input."""
