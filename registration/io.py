@@ -89,7 +89,11 @@ def _read_npy(path: Path) -> NDArray[np.float64]:
                f"the file holds {size}")
         raise InvalidInputError(msg)
     try:  # the header first: np.load allocates what it declares before reading the data
-        with path.open("rb") as fh:
+        with path.open("rb") as fh, warnings.catch_warnings():
+            # ast warns of a bad escape ("\\q") in a header's strings (DeprecationWarning, from 3.12
+            # SyntaxWarning): the header is read or refused below, and that alone is said
+            warnings.simplefilter("ignore", SyntaxWarning)
+            warnings.simplefilter("ignore", DeprecationWarning)
             version = np.lib.format.read_magic(fh)
             if version not in _NPY_HEADERS:
                 raise ValueError(f"format version {version[0]}.{version[1]} is not 1.0, 2.0 or 3.0")

@@ -76,6 +76,29 @@ def test_open3d_files_with_normals_and_colours_match_open3d(tmp_path: Path, suff
     np.testing.assert_array_equal(got, np.asarray(o3d.io.read_point_cloud(str(p)).points))
 
 
+@pytest.mark.parametrize("extra", ["", ", 'x': '\\q'"], ids=["read", "refused"])
+def test_npy_header_with_a_bad_escape_warns_of_nothing(tmp_path: Path, extra: str) -> None:
+    """numpy parses the header with ast, which warned (SyntaxWarning) of the invalid escape in a
+    header string such as a fuzzer writes; the header is read or refused, without the warning."""
+    import warnings
+
+    header = "{'descr': '<f8', 'fortran_order': False, 'shape': (2, 3)%s, }" % extra
+    if extra:
+        header = header.replace("'descr'", "'descr\\q'")  # a bad escape in a key numpy then refuses
+    header += " " * (-(10 + len(header) + 1) % 64) + "\n"
+    p = tmp_path / "a.npy"
+    p.write_bytes(b"\x93NUMPY\x01\x00" + struct.pack("<H", len(header)) + header.encode("latin1")
+                  + np.arange(6.0).tobytes())
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        if extra:
+            with pytest.raises(InvalidInputError, match="a.npy: not a readable .npy array"):
+                read_points(p)
+        else:
+            np.testing.assert_array_equal(read_points(p), np.arange(6.0).reshape(2, 3))
+    assert not seen, [str(w.message) for w in seen]
+
+
 def test_npy_and_text(tmp_path: Path) -> None:
     np.save(tmp_path / "a.npy", np.hstack([PTS, np.ones((50, 1))]))
     np.testing.assert_array_equal(read_points(tmp_path / "a.npy"), PTS)
