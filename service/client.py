@@ -32,6 +32,7 @@ import random
 import threading
 import time
 import uuid
+import weakref
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal, Self
@@ -181,7 +182,7 @@ class ServiceView:
         if not key.startswith(self._base):
             return
         name, sep, k = key[len(self._base):].rpartition("-")
-        if not sep or not name or not k.isdigit():
+        if not sep or not name or not k.isascii() or not k.isdigit():  # ("²".isdigit(); int("²") raises)
             log.debug("liveliness token %s is not <prefix>/alive/<instance>-<k>: ignored", key)
             return
         with self._changed:
@@ -266,6 +267,87 @@ class ServiceView:
             return self._changed.wait_for(lambda: len(self._instances) >= count, timeout)
 
 
+class _Held:
+    """What a client holds open: its zenoh ``session`` (closed by :func:`_release` only when
+    it is the client's ``own``; the session is what owns the client's zenoh shared-memory file
+    in /dev/shm), the liveliness subscriber ``tokens`` and the ``threads`` that follow the
+    instances. Kept apart from the client, and the threads given only this and the view, so
+    that nothing but the caller keeps a client alive and its finalizer can run."""
+
+    def __init__(self, session: Any, own: bool) -> None:
+        self.session = session
+        self.own = own
+        self.stop = threading.Event()
+        self.tokens: Any = None
+        self.threads: list[threading.Thread] = []
+
+
+def _release(held: _Held) -> None:
+    """Stop following the instances and close the session if it is the client's own: run once,
+    by :meth:`RegistrationClient.close`, when the client is garbage-collected or at interpreter
+    exit, whichever comes first (``weakref.finalize``)."""
+    held.stop.set()
+    tokens, held.tokens = held.tokens, None
+    if tokens is not None:
+        try:
+            tokens.undeclare()  # (its channel closes: the token thread's recv() ends)
+        except Exception as exc:  # the session closed under us
+            log.debug("liveliness subscriber undeclare: %s", exc)
+    for th in held.threads:
+        if th is not threading.current_thread():  # (a garbage collection may run this in one of them)
+            th.join(5.0)
+    held.threads.clear()
+    session, held.session = held.session, None
+    if held.own and session is not None:
+        try:
+            session.close()
+        except Exception as exc:  # zenoh's own error; nothing is left to do about it
+            log.warning("closing the client's zenoh session failed: %s", exc)
+
+
+def _follow_tokens(handler: Any, view: ServiceView) -> None:
+    """Feed the liveliness samples of ``handler`` (a channel) to ``view`` until it is closed."""
+    import zenoh
+
+    while True:
+        try:
+            sample = handler.recv()
+        except zenoh.ZError:  # undeclared: the channel is closed
+            return
+        try:  # one sample that is not understood must not end the reading (the channel would fill)
+            view.token(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+        except Exception as exc:
+            log.warning("liveliness sample %s not understood: %s", sample.key_expr, exc)
+
+
+def _poll_health(held: _Held, prefix: str, view: ServiceView, interval: float) -> None:
+    while not held.stop.wait(interval):
+        if view.names():
+            _ask_health(held.session, prefix, view, 1.0)
+
+
+def _ask_health(session: Any, prefix: str, view: ServiceView, timeout: float) -> int:
+    """One query on ``<prefix>/workers/*/health``, its answers taken into ``view``; how many answered."""
+    import zenoh
+
+    if session is None:
+        return 0
+    count = 0
+    try:
+        for reply in session.get(f"{prefix}/workers/*/health", target=zenoh.QueryTarget.ALL,
+                                 consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout):
+            if reply.ok is None:
+                continue
+            try:
+                view.health(decode_reply(reply.ok.payload.to_bytes(), "health"))
+                count += 1
+            except ProtocolError as exc:
+                log.debug("a health reply was not understood: %s", exc)
+    except Exception as exc:  # the session closing under the poller
+        log.debug("health poll failed: %s", exc)
+    return count
+
+
 class RegistrationClient:
     """Talks to a scanreg service at ``connect`` (one endpoint or several) under ``prefix``.
 
@@ -280,6 +362,10 @@ class RegistrationClient:
     (see the module docstring): ``health_interval`` seconds between two polls of their health,
     ``seed`` for the choice between equally loaded ones. The client is thread-safe: threads may
     share it (each request still goes to the least loaded instance).
+
+    Use it as a context manager or call :meth:`close`; a client that is never closed is closed
+    when it is garbage-collected or at interpreter exit (its session, and with it zenoh's
+    shared-memory file in /dev/shm, released).
     """
 
     def __init__(self, connect: str | Sequence[str] = DEFAULT_ENDPOINT, prefix: str = "scanreg", *,
@@ -294,14 +380,17 @@ class RegistrationClient:
         self.spread = spread
         self.health_interval = float(health_interval)
         self.view = ServiceView(self.prefix, seed=seed)
-        self._own = session is None
         self.session = session if session is not None else open_session(
             zenoh_config(mode, (), self.endpoints), zenoh)
-        self._tokens: Any = None
-        self._stop = threading.Event()
-        self._poller: threading.Thread | None = None
+        self._held = _Held(self.session, own=session is None)
+        # (not __del__: a finalizer also runs at interpreter exit, and holds no reference to the client)
+        self._finalizer = weakref.finalize(self, _release, self._held)
         if spread:
-            self._follow_instances()
+            try:
+                self._follow_instances()
+            except BaseException:
+                self._finalizer()
+                raise
 
     def __enter__(self) -> Self:
         return self
@@ -310,60 +399,31 @@ class RegistrationClient:
         self.close()
 
     def close(self) -> None:
-        self._stop.set()
-        if self._poller is not None:
-            self._poller.join(5.0)
-            self._poller = None
-        if self._tokens is not None:
-            try:
-                self._tokens.undeclare()
-            except Exception as exc:  # the session closed under us
-                log.debug("liveliness subscriber undeclare: %s", exc)
-            self._tokens = None
-        if self._own and self.session is not None:
-            self.session.close()
+        """Stop following the instances and close the session (unless it was given). Calling it
+        again does nothing; a client that is never closed is closed when it is garbage-collected
+        or at interpreter exit."""
+        self._finalizer()
         self.session = None
 
     # -- the live instances -----------------------------------------------------------------
 
     def _follow_instances(self) -> None:
-        import zenoh
-
-        def on_token(sample: Any) -> None:  # zenoh's thread: only bookkeeping, never blocks
-            self.view.token(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
-
-        self._tokens = self.session.liveliness().declare_subscriber(f"{self.prefix}/alive/**", on_token,
-                                                                    history=True)
-        self._poller = threading.Thread(target=self._poll_health, name="scanreg-client-health", daemon=True)
-        self._poller.start()
-
-    def _poll_health(self) -> None:
-        while not self._stop.wait(self.health_interval):
-            if self.view.names():
-                self.refresh_health()
+        held = self._held
+        # a channel read by a daemon thread of ours, not a callback: zenoh runs callbacks on a
+        # thread that is no daemon, so the interpreter waited for it at exit (forever, as long
+        # as the subscriber was declared) and the finalizer never ran
+        held.tokens = self.session.liveliness().declare_subscriber(f"{self.prefix}/alive/**", history=True)
+        for name, target, args in (
+                ("scanreg-client-tokens", _follow_tokens, (held.tokens.handler, self.view)),
+                ("scanreg-client-health", _poll_health, (held, self.prefix, self.view, self.health_interval))):
+            th = threading.Thread(target=target, args=args, name=name, daemon=True)
+            th.start()
+            held.threads.append(th)
 
     def refresh_health(self, timeout: float = 1.0) -> int:
         """Ask every live instance for its health (one query on ``<prefix>/workers/*/health``)
         and take the answers into :attr:`view`; how many answered."""
-        import zenoh
-
-        session = self.session
-        if session is None:
-            return 0
-        count = 0
-        try:
-            for reply in session.get(f"{self.prefix}/workers/*/health", target=zenoh.QueryTarget.ALL,
-                                     consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout):
-                if reply.ok is None:
-                    continue
-                try:
-                    self.view.health(decode_reply(reply.ok.payload.to_bytes(), "health"))
-                    count += 1
-                except ProtocolError as exc:
-                    log.debug("a health reply was not understood: %s", exc)
-        except Exception as exc:  # the session closing under the poller
-            log.debug("health poll failed: %s", exc)
-        return count
+        return _ask_health(self.session, self.prefix, self.view, timeout)
 
     def instances(self) -> dict[str, InstanceLoad]:
         """What the client knows of each live instance, by name (a copy)."""

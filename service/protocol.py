@@ -19,8 +19,9 @@ Replies are UTF-8 JSON objects (``"kind"`` says which), error replies too (with 
 Decoders check every size against :class:`Limits` before allocating and raise
 :class:`~service.errors.ProtocolError` (``code`` ``bad_request``, ``unsupported_version`` or
 ``too_large``) with the numbers involved; nothing raises ``struct.error``, ``KeyError`` or
-``json.JSONDecodeError``. Points come back as (N, 3) float64 in the scan's own frame;
-``transformation`` and ``init`` are 4x4 ``T_target_source``.
+``json.JSONDecodeError``. A payload refused on its size alone still names its request when its
+header and metadata are sound (:func:`peek_request_id`). Points come back as (N, 3) float64 in
+the scan's own frame; ``transformation`` and ``init`` are 4x4 ``T_target_source``.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ import json
 import math
 import re
 import struct
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal, TypeGuard
 
@@ -48,6 +49,7 @@ __all__ = [
     "HEADER_SIZE",
     "MAGIC",
     "MAP_ID_PATTERN",
+    "PEEK_METADATA_BYTES",
     "PROTOCOL_VERSION",
     "AlignRequest",
     "Buffer",
@@ -66,6 +68,7 @@ __all__ = [
     "encode_reply",
     "encode_scan",
     "jsonable",
+    "peek_request_id",
     "split_message",
 ]
 
@@ -84,6 +87,10 @@ ENCODINGS = ("array", "pointcloud2")
 
 MAP_ID_PATTERN = re.compile(r"[A-Za-z0-9_.\-]{1,64}")
 """A map id: 1-64 of ``A-Z a-z 0-9 _ . -`` (one zenoh key chunk, no wildcards)."""
+
+PEEK_METADATA_BYTES = 64 * 2**10
+"""At most this much metadata is read to find the ``request_id`` of a request refused before it
+is decoded (:func:`peek_request_id`): a real request's metadata is well under 2 KiB."""
 
 _REQUEST_ID_MAX = 128
 _CONFIG_MAX_DEPTH = 4
@@ -196,6 +203,7 @@ def encode_message(metadata: Mapping[str, Any], buffers: Sequence[Buffer] = ()) 
     chunks: list[bytes | memoryview] = []
     offset = 0
     for buf in buffers:
+        raw: bytes | memoryview
         if buf.encoding == "pointcloud2":
             raw = bytes(buf.data)
             desc: dict[str, Any] = {"name": buf.name, "encoding": "pointcloud2"}
@@ -204,7 +212,8 @@ def encode_message(metadata: Mapping[str, Any], buffers: Sequence[Buffer] = ()) 
                 msg = f"buffer {buf.name!r}: dtype {buf.dtype!r} is not one of {sorted(DTYPES)}"
                 raise _fail(msg)
             arr = np.ascontiguousarray(buf.data, dtype=DTYPES[buf.dtype])
-            raw = memoryview(arr.reshape(-1).view(np.uint8))  # its bytes, joined below without a copy of their own
+            # its bytes, joined below without a copy of their own
+            raw = memoryview(arr.reshape(-1).view(np.uint8))  # type: ignore[arg-type]
             desc = {"name": buf.name, "encoding": "array", "dtype": buf.dtype, "shape": list(arr.shape)}
         desc["offset"] = offset
         desc["nbytes"] = len(raw)
@@ -323,7 +332,7 @@ def split_message(payload: bytes | bytearray | memoryview, limits: Limits = Limi
     n = len(buf)
     if n > limits.max_payload_bytes:
         msg = f"payload of {n} bytes exceeds the limit of {limits.max_payload_bytes} bytes"
-        raise _fail(msg, "too_large")
+        raise _fail(msg, "too_large", peek_request_id(lambda k: buf[:k], n, limits))
     if n < HEADER_SIZE:
         msg = f"message truncated: {n} bytes, the header alone needs {HEADER_SIZE}"
         raise _fail(msg)
@@ -358,6 +367,37 @@ def split_message(payload: bytes | bytearray | memoryview, limits: Limits = Limi
         msg = f"metadata must be a JSON object, got {type(meta).__name__}"
         raise _fail(msg)
     return meta, buf[HEADER_SIZE + mlen:]
+
+
+def peek_request_id(read: Callable[[int], bytes | bytearray | memoryview | None], size: int,
+                    limits: Limits = Limits()) -> str | None:
+    """The ``request_id`` of a request that is refused before it is decoded (a payload over the
+    size limit, a service that is stopping), read from its header and metadata alone.
+
+    ``read(k)`` gives the first ``k`` bytes of the ``size``-byte payload (or None when it cannot);
+    it is asked twice at most: for the header, then for the header and the metadata, and never
+    for the data section. None, never an exception, when the header is not a sound version-1
+    header (magic, version, flags 0), when its metadata length is past
+    ``limits.max_metadata_bytes``, :data:`PEEK_METADATA_BYTES` or the payload's end, or when the
+    metadata is not a JSON object with a valid ``request_id`` (a string of at most 128 characters)."""
+    if size < HEADER_SIZE:
+        return None
+    head = read(HEADER_SIZE)
+    if head is None or len(head) != HEADER_SIZE:
+        return None
+    magic, version, flags, mlen = _HEADER.unpack(head)
+    if magic != MAGIC or version not in SUPPORTED_VERSIONS or flags != 0:
+        return None
+    if mlen > min(limits.max_metadata_bytes, PEEK_METADATA_BYTES) or HEADER_SIZE + mlen > size:
+        return None
+    whole = read(HEADER_SIZE + mlen)
+    if whole is None or len(whole) != HEADER_SIZE + mlen:
+        return None
+    try:
+        meta = json.loads(bytes(whole[HEADER_SIZE:]).decode("utf-8"), parse_constant=_no_constant)
+        return _request_id(meta) if isinstance(meta, dict) else None
+    except (UnicodeDecodeError, ValueError, RecursionError, ProtocolError):
+        return None
 
 
 def _no_constant(name: str) -> Any:

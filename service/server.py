@@ -32,10 +32,12 @@ queued and running ones are finished, then workers, tokens and the session are c
 
 from __future__ import annotations
 
+import functools
 import itertools
 import logging
 import multiprocessing as mp
 import secrets
+import struct
 import threading
 import time
 from collections import OrderedDict, deque
@@ -58,6 +60,7 @@ from .protocol import (
     decode_request,
     encode_error,
     encode_reply,
+    peek_request_id,
 )
 from .stats import ServiceStats
 
@@ -82,6 +85,26 @@ with it, zenoh 1.10 moves every large query of a client on this machine through 
 of that client's, which the service maps and never unmaps, even after the client has gone
 (eclipse-zenoh/zenoh#2787, #1700): 16 MiB and a file descriptor per client session. Loopback
 TCP costs a few milliseconds per megabyte instead."""
+
+
+def _payload_head(payload: Any, size: int) -> bytes | None:
+    """The first ``size`` bytes of a zenoh payload (``ZBytes``) without a copy of the rest, or
+    None when it is shorter (or zenoh refuses). ``ZBytes`` has no slicing in Python; zenoh's
+    own deserializer reads it in place, and its fixed-width unsigned integers are their
+    little-endian bytes and nothing more (the zenoh serialization format), so reading
+    ``size // 8`` UInt64 and ``size % 8`` UInt8 values reads exactly those bytes."""
+    try:
+        from zenoh import ext
+    except ImportError:  # a zenoh built without its ext module
+        return None
+    words, rest = divmod(size, 8)
+    fields: Any = tuple[(ext.UInt64,) * words + (ext.UInt8,) * rest]  # type: ignore[misc]
+    try:
+        values: tuple[int, ...] = ext.z_deserialize(fields, payload)
+    except Exception as exc:  # ZDeserializeError: fewer bytes than that
+        log.debug("the first %d bytes of a payload of %d could not be read: %s", size, len(payload), exc)
+        return None
+    return struct.pack(f"<{words}Q{rest}B", *values)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -539,16 +562,16 @@ class RegistrationService:
         t0 = time.monotonic()
         reply = self._new_reply(query, key, "align")
         self.stats.count("requests.align")
-        if self._draining:
-            reply.error("shutting_down", "the service is stopping and takes no new requests")
-            return reply
         payload = query.payload
+        if self._draining:
+            self._refuse(reply, payload, "shutting_down", "the service is stopping and takes no new requests")
+            return reply
         if payload is None:
             reply.error("bad_request", "an align request needs a payload (see service/PROTOCOL.md)")
             return reply
         if len(payload) > self.config.max_payload_bytes:
-            reply.error("too_large", f"payload of {len(payload)} bytes exceeds the limit of "
-                                     f"{self.config.max_payload_bytes} bytes")
+            self._refuse(reply, payload, "too_large", f"payload of {len(payload)} bytes exceeds the limit of "
+                                                      f"{self.config.max_payload_bytes} bytes")
             return reply
         try:
             req = decode_request(payload.to_bytes(), self.config.limits, expect="align")
@@ -568,6 +591,16 @@ class RegistrationService:
         job = _Job("align", req, reply, t0, t0 + self._deadline_seconds(req), decode_s)
         self._admit(job)
         return reply
+
+    def _refuse(self, reply: _Reply, payload: Any, code: str, message: str) -> None:
+        """Answer ``code`` to a request before decoding it (the service stopping, a payload over
+        the size limit), with its request_id when its header and metadata give it: read from
+        them alone (at most :data:`~service.protocol.PEEK_METADATA_BYTES` of metadata, never
+        the scans; see :func:`~service.protocol.peek_request_id`), else none."""
+        if payload is not None:
+            reply.request_id = peek_request_id(functools.partial(_payload_head, payload), len(payload),
+                                               self.config.limits)
+        reply.error(code, message)
 
     def _admit(self, job: _Job) -> bool:
         with self._cond:
@@ -635,14 +668,14 @@ class RegistrationService:
 
     def _put_map(self, map_id: str, payload: Any, reply: _Reply, t0: float) -> None:
         if self._draining:
-            reply.error("shutting_down", "the service is stopping and takes no new requests")
+            self._refuse(reply, payload, "shutting_down", "the service is stopping and takes no new requests")
             return
         if self.config.map_cache_size == 0:
-            reply.error("bad_request", "the map cache is disabled (map_cache_size 0)")
+            self._refuse(reply, payload, "bad_request", "the map cache is disabled (map_cache_size 0)")
             return
         if len(payload) > self.config.max_payload_bytes:
-            reply.error("too_large", f"payload of {len(payload)} bytes exceeds the limit of "
-                                     f"{self.config.max_payload_bytes} bytes")
+            self._refuse(reply, payload, "too_large", f"payload of {len(payload)} bytes exceeds the limit of "
+                                                      f"{self.config.max_payload_bytes} bytes")
             return
         try:
             req = decode_request(payload.to_bytes(), self.config.limits, expect="put_map")

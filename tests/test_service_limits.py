@@ -3,6 +3,8 @@ and during the work (with the stuck worker restarted), size limits, and draining
 
 from __future__ import annotations
 
+import functools
+import struct
 import threading
 import time
 from collections.abc import Iterator
@@ -14,7 +16,7 @@ import pytest
 from registration import RegistrationConfig, synthetic
 from service.client import RegistrationClient
 from service.errors import DeadlineExceededError, NoServiceError, ShuttingDownError
-from service.protocol import decode_error, encode_align_request
+from service.protocol import HEADER_SIZE, Limits, decode_error, encode_align_request, encode_map_put
 
 from .conftest import assert_pose_close
 from .test_service_support import pending_replies, replies, running_service, synthetic_pair, wait_for
@@ -110,10 +112,43 @@ def test_size_limits(client: RegistrationClient) -> None:
     got = replies(client.session, f"{PREFIX}/align", encode_align_request(many, target_map="x", dtype="<f4"))
     code, msg, _ = decode_error(got[0][1])
     assert code == "too_large" and "300000 points exceed the limit of 250000 points" in msg
-    huge = encode_align_request(rng.normal(size=(240_000, 3)), rng.normal(size=(240_000, 3)))  # 11.5 MB
+    huge = encode_align_request(rng.normal(size=(240_000, 3)), rng.normal(size=(240_000, 3)),
+                                request_id="huge-1")  # 11.5 MB
     got = replies(client.session, f"{PREFIX}/align", huge)
-    code, msg, _ = decode_error(got[0][1])
+    code, msg, rid = decode_error(got[0][1])
     assert code == "too_large" and f"payload of {len(huge)} bytes exceeds the limit of 8388608 bytes" in msg
+    assert rid == "huge-1"  # read from the header and metadata, the scans left unread
+    big_map = encode_map_put(rng.normal(size=(400_000, 3)), map_id="big", request_id="put-1")  # 9.6 MB
+    got = replies(client.session, f"{PREFIX}/maps/big", big_map)
+    assert [decode_error(raw)[::2] for ok, raw in got if not ok] == [("too_large", "put-1")], got
+    garbage = b"\xff" * (9 * 2**20)  # no header to read an id from: refused all the same, without one
+    got = replies(client.session, f"{PREFIX}/align", garbage)
+    code, msg, rid = decode_error(got[0][1])
+    assert code == "too_large" and f"payload of {len(garbage)} bytes exceeds" in msg and rid is None
+
+
+def test_the_request_id_of_a_refused_payload_is_read_from_its_head_alone() -> None:
+    import tracemalloc
+
+    import zenoh
+
+    from service.protocol import peek_request_id
+    from service.server import _payload_head
+
+    raw = encode_align_request(np.ones((1_000_000, 3)), target_map="m", request_id="head-1")  # 24 MB
+    payload = zenoh.ZBytes(raw)
+    end = HEADER_SIZE + struct.unpack_from("<I", raw, 8)[0]
+    tracemalloc.start()
+    try:
+        head = _payload_head(payload, end)
+        rid = peek_request_id(functools.partial(_payload_head, payload), len(payload),
+                              Limits(max_payload_bytes=2**20))
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert head == raw[:end] and rid == "head-1"
+    assert peak < 2**20, f"{peak} bytes allocated to read a {end}-byte head of a {len(raw)}-byte payload"
+    assert _payload_head(payload, len(raw) + 1) is None  # past its end: nothing, not an error
 
 
 def test_stop_drains_in_flight_and_refuses_new_requests() -> None:
@@ -135,8 +170,11 @@ def test_stop_drains_in_flight_and_refuses_new_requests() -> None:
         stopper = threading.Thread(target=svc.stop, kwargs={"drain": True, "timeout": 20.0})
         stopper.start()
         assert wait_for(lambda: svc.health()["state"] == "draining", 5.0)
-        with pytest.raises(ShuttingDownError, match="the service is stopping"):
-            c.register(src, tgt)
+        with pytest.raises(ShuttingDownError, match="the service is stopping") as info:
+            c.register(src, tgt, request_id="late-1")
+        assert info.value.request_id == "late-1"
+        got = replies(c.session, "draintest/maps/late", encode_map_put(tgt[:100], request_id="late-map"), 10.0)
+        assert [decode_error(raw)[::2] for ok, raw in got if not ok] == [("shutting_down", "late-map")], got
         th.join(30.0)
         stopper.join(30.0)
         assert_pose_close(results["first"].transformation, t_true, 1.0, 0.1)  # answered, not dropped

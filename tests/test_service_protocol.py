@@ -30,6 +30,7 @@ from service.protocol import (
     encode_reply,
     encode_scan,
     jsonable,
+    peek_request_id,
 )
 
 from .test_service_support import pointcloud2
@@ -246,6 +247,77 @@ def test_request_id_is_kept_in_errors() -> None:
     with pytest.raises(ProtocolError) as info:
         decode_request(_with(_meta(buffers=[_SRC_DESC], request_id="abc", colour=1), _SRC_BYTES))
     assert info.value.request_id == "abc"
+
+
+def test_a_too_large_payload_keeps_its_request_id() -> None:
+    # the payload is refused on its size alone; its header and metadata still name the request
+    limits = Limits(max_payload_bytes=4096)
+    big = encode_align_request(RNG.normal(size=(300, 3)), target_map="m", request_id="big-1")
+    with pytest.raises(ProtocolError, match="payload of 7.* bytes exceeds the limit of 4096") as info:
+        decode_request(big, limits)
+    assert info.value.code == "too_large" and info.value.request_id == "big-1"
+    meta = _meta(buffers=[_SRC_DESC], request_id="x" * 100, config={"seed": 1})
+    with pytest.raises(ProtocolError, match="metadata of .* bytes exceeds the limit of 100") as info:
+        decode_request(_with(meta, _SRC_BYTES), Limits(max_metadata_bytes=100))
+    assert info.value.request_id is None  # a length past the limit is not trusted, not even to read the id
+
+
+def _reader(raw: bytes, asked: list[int]) -> Any:
+    def read(k: int) -> bytes:
+        asked.append(k)
+        return raw[:k]
+
+    return read
+
+
+_PEEK_META = _meta(buffers=[_SRC_DESC], request_id="p-1")
+_PEEK_LEN = len(json.dumps(_PEEK_META).encode())
+_NAN_META = b'{"request_id":"p-1","x":NaN}'
+
+PEEK: list[tuple[str, bytes, Limits, str | None]] = [
+    ("sound", _with(_PEEK_META, _SRC_BYTES), Limits(), "p-1"),
+    ("a put_map", encode_map_put(SRC, request_id="m-1"), Limits(), "m-1"),
+    ("no request_id", _GOOD, Limits(), None),
+    ("empty payload", b"", Limits(), None),
+    ("short header", MAGIC + b"\x01\x00", Limits(), None),
+    ("wrong magic", _with(_PEEK_META, _SRC_BYTES, magic=b"PCD2"), Limits(), None),
+    ("wrong version", _with(_PEEK_META, _SRC_BYTES, version=7), Limits(), None),
+    ("flags set", _with(_PEEK_META, _SRC_BYTES, flags=1), Limits(), None),
+    ("metadata past the end", struct.pack("<4sHHI", MAGIC, 1, 0, 1000) + b'{"request_id":"p-1"}', Limits(), None),
+    ("metadata over the limit", _with(_PEEK_META, _SRC_BYTES), Limits(max_metadata_bytes=_PEEK_LEN - 1), None),
+    ("metadata not JSON", struct.pack("<4sHHI", MAGIC, 1, 0, 5) + b"{oops", Limits(), None),
+    ("metadata not UTF-8", struct.pack("<4sHHI", MAGIC, 1, 0, 3) + b"\xff\xfe{", Limits(), None),
+    ("metadata a list", _with(["p-1"]), Limits(), None),  # type: ignore[arg-type]
+    ("NaN in JSON", struct.pack("<4sHHI", MAGIC, 1, 0, len(_NAN_META)) + _NAN_META, Limits(), None),
+    ("request_id a number", _with(_meta(buffers=[], request_id=7)), Limits(), None),
+    ("request_id too long", _with(_meta(buffers=[], request_id="x" * 129)), Limits(), None),
+]
+
+
+@pytest.mark.parametrize(("raw", "limits", "want"), [c[1:] for c in PEEK], ids=[c[0] for c in PEEK])
+def test_peek_request_id_reads_only_a_sound_header_and_metadata(raw: bytes, limits: Limits,
+                                                                want: str | None) -> None:
+    asked: list[int] = []
+    assert peek_request_id(_reader(raw, asked), len(raw), limits) == want
+    if len(raw) >= HEADER_SIZE:
+        assert asked[0] == HEADER_SIZE
+    mlen = struct.unpack_from("<I", raw, 8)[0] if len(raw) >= HEADER_SIZE else 0
+    assert all(k <= HEADER_SIZE + mlen for k in asked) and len(asked) <= 2  # never the data section
+
+
+def test_peek_request_id_never_reads_past_the_metadata_of_a_huge_payload() -> None:
+    head = _with(_PEEK_META)  # header and metadata only: the 2**40 bytes said to follow are never asked for
+    asked: list[int] = []
+    assert peek_request_id(_reader(head, asked), 2**40) == "p-1"
+    assert asked == [HEADER_SIZE, len(head)]
+    # metadata past the bound of a peek (64 KiB) is not read, even within the metadata limit
+    padded = _with(_meta(buffers=[], request_id="p-2", config={"pad": "x" * 70_000}))
+    asked.clear()
+    assert peek_request_id(_reader(padded, asked), 2**40) is None
+    assert asked == [HEADER_SIZE]
+    # a reader that cannot give the bytes (the transport refusing) is no id, not an error
+    assert peek_request_id(lambda k: None, 2**40) is None
+    assert peek_request_id(lambda k: head[:k - 1], 2**40) is None
 
 
 def test_replies_and_errors() -> None:

@@ -409,7 +409,7 @@ def test_one_answer_per_request_and_only_its_own(meeting_point: tuple[Any, str],
 
 def test_the_view_follows_tokens_health_and_own_requests() -> None:
     view = ServiceView("p", seed=0)
-    for key in ("p/alive/a-0", "p/alive/a-1", "p/alive/b-x-0", "p/alive/junk", "q/alive/c-0"):
+    for key in ("p/alive/a-0", "p/alive/a-1", "p/alive/b-x-0", "p/alive/junk", "q/alive/c-0", "p/alive/d-\u00b2"):
         view.token(key, True)
     assert view.names() == ["a", "b-x"] and view.snapshot()["a"].workers == {0, 1}
     view.health({"instance": "a", "queue_depth": 3, "in_flight": 2, "queue_size": 8, "state": "serving"})
@@ -429,6 +429,35 @@ def test_the_view_follows_tokens_health_and_own_requests() -> None:
     view.health({"instance": "gone", "queue_depth": 0})  # no token: ignored
     assert view.names() == ["a"]
     assert json.dumps(sorted(view.snapshot()))  # plain names
+
+
+def test_a_token_the_view_cannot_take_does_not_stop_the_client_following(
+        meeting_point: tuple[Any, str], monkeypatch: pytest.MonkeyPatch) -> None:
+    """The client reads liveliness samples from a channel in a thread of its own: one sample
+    that raises must not end that thread (the channel would fill, and then block zenoh)."""
+    sess, ep = meeting_point
+    taken = ServiceView.token
+
+    def token(self: ServiceView, key: str, alive: bool) -> None:
+        if "odd" in key:
+            raise ValueError(f"cannot take {key}")
+        taken(self, key, alive)
+
+    monkeypatch.setattr(ServiceView, "token", token)
+    odd = sess.liveliness().declare_token("fk8/alive/odd-0")
+    try:
+        with RegistrationClient(ep, "fk8", timeout=5.0) as c:
+            time.sleep(0.5)  # the odd token's sample is read (and refused) first
+            fakes = [_Fake(sess, "fk8", f"i{k}", "ok") for k in range(2)]
+            try:
+                assert c.wait_for_instances(2, 5.0), c.instances()
+                assert sorted(c.instances()) == ["i0", "i1"]
+                assert any(t.name == "scanreg-client-tokens" for t in threading.enumerate())
+            finally:
+                for f in fakes:
+                    f.close()
+    finally:
+        odd.undeclare()
 
 
 def test_a_shared_client_counts_its_requests_in_flight(meeting_point: tuple[Any, str]) -> None:

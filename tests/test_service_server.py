@@ -3,8 +3,14 @@ port, reached through the client and through raw zenoh queries."""
 
 from __future__ import annotations
 
+import gc
+import subprocess
+import sys
+import threading
 import time
+import weakref
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -30,6 +36,9 @@ from .test_service_support import (
     synthetic_pair,
     wait_for,
 )
+
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -247,6 +256,73 @@ def test_client_timeout() -> None:
             q.drop()
         queryable.undeclare()
         silent.close()
+
+
+# a client that is never closed: it follows the instances (a liveliness subscriber, a health
+# poller) and has asked once; then the process ends. It prints the zenoh shared-memory files it maps.
+_UNCLOSED = """
+import sys
+from service.client import RegistrationClient
+
+client = RegistrationClient(sys.argv[1], sys.argv[2], timeout=20.0)
+assert client.wait_for_instances(1, 10.0), "no instance seen"
+client.health()
+with open("/proc/self/maps") as maps:
+    files = {line.split(maxsplit=5)[5].strip() for line in maps if "/dev/shm/" in line and ".zenoh" in line}
+print("\\n".join(sorted(files)), flush=True)
+"""
+
+
+def test_a_client_never_closed_lets_its_process_end_and_leaves_no_shared_memory(service: Any) -> None:
+    proc = subprocess.Popen([sys.executable, "-c", _UNCLOSED, service.endpoint, "srvtest"], cwd=ROOT,
+                            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        out, err = proc.communicate(timeout=30.0)
+    except subprocess.TimeoutExpired:  # (it hung at exit: zenoh's callback thread is not a daemon)
+        proc.kill()
+        out, err = proc.communicate()
+    files = [f.strip().removesuffix(" (deleted)") for f in out.splitlines() if f.strip()]
+    assert files, f"the client mapped no zenoh shared memory: nothing to check (stderr: {err[-1000:]})"
+    left = [f for f in files if Path(f).exists()]
+    assert proc.returncode == 0 and not left, (proc.returncode, left, err[-2000:])
+
+
+def _client_threads() -> list[threading.Thread]:
+    return [t for t in threading.enumerate() if t.name.startswith("scanreg-client")]
+
+
+def test_a_client_dropped_without_close_closes_its_session(service: Any) -> None:
+    before = _client_threads()
+    client = RegistrationClient(service.endpoint, "srvtest", timeout=10.0)
+    assert client.wait_for_instances(1, 5.0) == [service.instance]
+    sess = client.session
+    ref = weakref.ref(client)
+    del client
+    gc.collect()
+    assert ref() is None, gc.get_referrers(ref())  # nothing of its own (threads, callbacks) keeps it alive
+    assert sess.is_closed()
+    assert wait_for(lambda: _client_threads() == before, 5.0), _client_threads()
+
+
+def test_close_is_idempotent_and_a_closed_client_refuses(service: Any) -> None:
+    client = RegistrationClient(service.endpoint, "srvtest", timeout=10.0)
+    sess = client.session
+    client.close()
+    client.close()
+    assert sess.is_closed() and client.session is None
+    with pytest.raises(NoServiceError, match="the client is closed"):
+        client.health()
+    ref = weakref.ref(client)
+    del client
+    gc.collect()  # its finalizer has run already: nothing is closed twice
+    assert ref() is None
+    borrowed = session(connect=(service.endpoint,), mode="client")
+    try:
+        with RegistrationClient(service.endpoint, "srvtest", session=borrowed) as c:
+            assert c.health()["instance"] == service.instance
+        assert not borrowed.is_closed()  # a session it was given is not its to close
+    finally:
+        borrowed.close()
 
 
 @pytest.mark.realdata
