@@ -13,9 +13,9 @@ a vertex element or without x/y/z properties all raise :class:`InvalidInputError
 path and the numbers involved. What a header declares (points, header and record lengths, LAS
 record counts, LAZ chunk sizes, chunk tables and layers) is checked against the file's size
 before anything is allocated for it, so a few hundred bytes claiming 10^11 points are refused
-at once. A LAZ file's point count, which compression keeps from bounding exactly, is refused
-when its points would decompress to more than 10000 times the file's size (lazrs compresses one
-point repeated about 3000 times, uniformly random points 3 to 5 times).
+at once. A LAZ file's point count, which compression keeps from bounding by the file's size (one
+point repeated compresses 2,800 to 27,000 times), must fit in its chunk table (chunks of a fixed
+size, or the counts of variable ones) and, decompressed, in the machine's memory.
 
 Every point the file holds is returned, in file order, in the file's own frame. Nothing is
 dropped silently: rows whose coordinates are NaN or infinite (e.g. the invalid pixels of an
@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import struct
 import tokenize
 import warnings
@@ -88,12 +89,18 @@ def _read_npy(path: Path) -> NDArray[np.float64]:
         msg = (f"{path}: .npy header of {declared} bytes declared at byte {at - len(length)}, "
                f"the file holds {size}")
         raise InvalidInputError(msg)
+    # numpy parses the header with ast, which warns of a bad escape ("\\q") in its strings
+    # (DeprecationWarning, from 3.12 SyntaxWarning). A numeric array's header, all this reads,
+    # holds no backslash (np.save writes a dtype string such as '<f8'): refused first.
+    # (numpy refuses a header over 10000 bytes itself.)
+    text = _read_head(path, at + min(declared, 10_001))[at:]
+    slash = text.find(b"\\")
+    if slash >= 0:
+        msg = (f"{path}: not a readable .npy array (its header holds a backslash at byte "
+               f"{at + slash}, which no numeric array's header does)")
+        raise InvalidInputError(msg)
     try:  # the header first: np.load allocates what it declares before reading the data
-        with path.open("rb") as fh, warnings.catch_warnings():
-            # ast warns of a bad escape ("\\q") in a header's strings (DeprecationWarning, from 3.12
-            # SyntaxWarning): the header is read or refused below, and that alone is said
-            warnings.simplefilter("ignore", SyntaxWarning)
-            warnings.simplefilter("ignore", DeprecationWarning)
+        with path.open("rb") as fh:
             version = np.lib.format.read_magic(fh)
             if version not in _NPY_HEADERS:
                 raise ValueError(f"format version {version[0]}.{version[1]} is not 1.0, 2.0 or 3.0")
@@ -126,7 +133,8 @@ def _read_npy(path: Path) -> NDArray[np.float64]:
     if arr.dtype.kind not in "iuf":  # complex would lose its imaginary part, timedelta its unit
         msg = f"{path}: array dtype {arr.dtype} is not an integer or floating-point type"
         raise InvalidInputError(msg)
-    return np.asarray(arr[:, :3], dtype=np.float64)
+    with np.errstate(invalid="ignore"):  # a signalling NaN warns on the cast; it stays NaN
+        return np.asarray(arr[:, :3], dtype=np.float64)
 
 
 def _read_kitti_bin(path: Path) -> NDArray[np.float64]:
@@ -337,8 +345,8 @@ def _walk_list_rows(data: NDArray[np.uint8], pos: int, rows: int, sizes: NDArray
     items of ``items[k]`` bytes each.
 
     Returns ``(end, row, prop, count)``: ``end`` >= 0 is the byte just past the last row; -1: the
-    data ends inside row ``row`` (at property ``prop``); -2: property ``prop`` of row ``row`` is a
-    list of ``count`` < 0 items. A count's items are not read, so a walk takes as many steps as
+    data ends inside row ``row`` (at property ``prop``, a list of ``count`` items, 0 when its count
+    itself is cut); -2: property ``prop`` of row ``row`` is a list of ``count`` < 0 items. A count's items are not read, so a walk takes as many steps as
     the file has bytes at most."""
     end = data.shape[0]
     for row in range(rows):
@@ -359,7 +367,7 @@ def _walk_list_rows(data: NDArray[np.uint8], pos: int, rows: int, sizes: NDArray
                 return -2, row, k, int(count)
             pos += size + count * items[k]
             if pos > end:
-                return -1, row, k, 0
+                return -1, row, k, int(count)
     return pos, 0, 0, 0
 
 
@@ -389,8 +397,11 @@ def _skip_binary_element(path: Path, element: _PlyElement, data: bytes, pos: int
                f"declares {count} items")
         raise InvalidInputError(msg)
     if end < 0:
+        prop = element.props[k]
+        what = (f" (list property {prop.name!r} declares {count} items of {items[k]} bytes)"
+                if prop.count_dtype is not None and count else "")
         msg = (f"{path}: the file ends inside element {element.name!r} (declared {element.count} rows), "
-               f"before the vertices: row {row} runs past its {len(data)} bytes")
+               f"before the vertices: row {row} runs past its {len(data)} bytes{what}")
         raise InvalidInputError(msg)
     return int(end)
 
@@ -428,8 +439,9 @@ def _read_ply(path: Path, data: bytes) -> NDArray[np.float64]:
         _check_surplus(path, data, pos + need, n, "vertices")
     rec = np.frombuffer(data, dtype=dtype, count=n, offset=pos)
     out = np.empty((n, 3), dtype=np.float64)
-    for c, k in enumerate(xyz):
-        out[:, c] = rec[f"p{k}"]
+    with np.errstate(invalid="ignore"):  # a signalling NaN warns on the cast; it stays NaN
+        for c, k in enumerate(xyz):
+            out[:, c] = rec[f"p{k}"]
     return out
 
 
@@ -585,8 +597,9 @@ def _read_pcd(path: Path, data: bytes) -> NDArray[np.float64]:
         dtype = np.dtype([(f"f{k}", f[1], (f[2],)) if f[2] > 1 else (f"f{k}", f[1])
                           for k, f in enumerate(fields)])
         rec = np.frombuffer(data, dtype=dtype, count=n, offset=body_at)
-        for c, name in enumerate(("x", "y", "z")):
-            out[:, c] = rec[f"f{names.index(name)}"]
+        with np.errstate(invalid="ignore"):  # a signalling NaN warns on the cast; it stays NaN
+            for c, name in enumerate(("x", "y", "z")):
+                out[:, c] = rec[f"f{names.index(name)}"]
         return out
     # binary_compressed: uint32 compressed size, uint32 uncompressed size, then an LZF block that
     # holds the fields one after another (all x, then all y, ...), not point by point
@@ -615,9 +628,10 @@ def _read_pcd(path: Path, data: bytes) -> NDArray[np.float64]:
         raise InvalidInputError(msg)
     offsets = np.cumsum([0] + [n * f[1].itemsize * f[2] for f in fields])
     out = np.empty((n, 3), dtype=np.float64)
-    for c, name in enumerate(("x", "y", "z")):
-        k = names.index(name)
-        out[:, c] = np.frombuffer(plain, dtype=fields[k][1], count=n, offset=int(offsets[k]))
+    with np.errstate(invalid="ignore"):  # a signalling NaN warns on the cast; it stays NaN
+        for c, name in enumerate(("x", "y", "z")):
+            k = names.index(name)
+            out[:, c] = np.frombuffer(plain, dtype=fields[k][1], count=n, offset=int(offsets[k]))
     return out
 
 
@@ -628,10 +642,6 @@ def _read_pcd(path: Path, data: bytes) -> NDArray[np.float64]:
 _LAS_VLR_HEADER = 54  # bytes of a variable-length record's header
 _LAS_EVLR_HEADER = 60  # bytes of an extended one's
 _LAZ_MAX_CHUNK = 2**24  # points per LAZ chunk accepted (LASzip writes 50000)
-# decompressed size of a LAZ file's points accepted, in multiples of the file's size: lazrs
-# stores one point repeated a million times in 1/2800 of its LAS size (formats 0, 3 and 6; 1/2900
-# for 10 million), uniformly random points in 1/3 to 1/5
-_LAZ_MAX_RATIO = 10_000
 # layers of each LAZ 1.4 item type in a layered chunk (Byte14: one per extra byte)
 _LAZ_LAYERS = {10: 9, 11: 1, 12: 2, 13: 1}
 
@@ -643,11 +653,11 @@ def _library_failure(exc: BaseException) -> bool:
     return isinstance(exc, Exception) or type(exc).__name__ == "PanicException"
 
 
-def _check_las_records(path: Path, laz: bool) -> tuple[int, int] | None:
+def _check_las_records(path: Path, laz: bool) -> tuple[int, str] | None:
     """Refuse a LAS/LAZ header whose counts cannot fit in the file, before laspy reads it: laspy
     reads as many (extended) variable-length records as the header declares, past the end of the
-    file if need be (a count of 4 billion takes hours). For a LAZ file of fixed-size chunks,
-    (chunks, points per chunk) of its chunk table, else None."""
+    file if need be (a count of 4 billion takes hours). For a LAZ file whose chunk table was
+    read, the most points it holds and how that was counted; else None."""
     size = path.stat().st_size
     head = _read_head(path, 247)
     if len(head) < 104 or not head.startswith(b"LASF"):
@@ -671,12 +681,13 @@ def _check_las_records(path: Path, laz: bool) -> tuple[int, int] | None:
 
 
 def _check_laz_chunks(path: Path, fh: BinaryIO, size: int, header_size: int, points_at: int,
-                      nvlr: int) -> tuple[int, int] | None:
+                      nvlr: int) -> tuple[int, str] | None:
     """Refuse the LAZ sizes lazrs allocates before it reads what they describe (the process
     aborts when the allocation fails): the chunk size of the laszip VLR (2^32 points), the count
     of the chunk table (2^30 entries of 16 bytes), and in LAZ 1.4 layered chunks the byte sizes
-    of the layers (2^31 bytes, filled). Returns (chunks, points per chunk) when the chunks have
-    a fixed size, else None."""
+    of the layers (2^31 bytes, filled). Returns the most points the chunk table holds (chunks
+    times a fixed chunk size, or the sum of variable chunks' counts) with how it was counted,
+    or None when the table was not read."""
     record = b""
     pos = header_size
     for _ in range(nvlr):
@@ -711,13 +722,14 @@ def _check_laz_chunks(path: Path, fh: BinaryIO, size: int, header_size: int, poi
         msg = (f"{path}: the LAZ chunk table at byte {table_at} declares {chunks} chunks, more than the "
                f"file's {size} bytes can hold")
         raise InvalidInputError(msg)
-    capacity = (int(chunks), int(chunk)) if chunk != 0xFFFFFFFF else None
+    fixed = chunk != 0xFFFFFFFF
+    most = (int(chunks) * int(chunk), f"{chunks} chunks of {chunk} points") if fixed else None
     layout = [struct.unpack_from("<HH", record, 34 + 6 * k) for k in range(items)
               if 40 + 6 * k <= len(record)]
-    if len(layout) != items or any(t not in _LAZ_LAYERS and t != 14 for t, _ in layout):
-        return capacity  # not LAZ 1.4 items (layered whatever the compressor field says), or items lazrs refuses
-    layers = sum(_LAZ_LAYERS.get(t, s) for t, s in layout)
-    first_point = sum(s for _, s in layout)
+    # LAZ 1.4 items (layered whatever the compressor field says), of which lazrs reads the sizes
+    layered = len(layout) == items and all(t in _LAZ_LAYERS or t == 14 for t, _ in layout)
+    if fixed and not layered:
+        return most
     try:
         import lazrs
 
@@ -725,8 +737,14 @@ def _check_laz_chunks(path: Path, fh: BinaryIO, size: int, header_size: int, poi
         table = lazrs.read_chunk_table(fh, lazrs.LazVlr(record))
     except BaseException as exc:  # lazrs refuses the table (or is not the backend): laspy will say so
         if _library_failure(exc):
-            return capacity
+            return most
         raise
+    if not fixed:
+        most = (sum(int(points) for points, _ in table), f"{len(table)} chunks of variable size")
+    if not layered:
+        return most
+    layers = sum(_LAZ_LAYERS.get(t, s) for t, s in layout)
+    first_point = sum(s for _, s in layout)
     start = points_at + 8
     for k, (_, nbytes) in enumerate(table):  # a chunk: its first point, a u32 point count, layer sizes
         fh.seek(start + first_point + 4)
@@ -736,32 +754,39 @@ def _check_laz_chunks(path: Path, fh: BinaryIO, size: int, header_size: int, poi
                    f"but the file holds {size} bytes")
             raise InvalidInputError(msg)
         start += nbytes
-    return capacity
+    return most
+
+
+def _physical_memory() -> int | None:
+    """Bytes of memory the machine has, or None where the OS does not say."""
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (AttributeError, ValueError, OSError):
+        return None
 
 
 def _check_point_count(path: Path, laz: bool, declared: int, record: int, start: int,
-                       chunking: tuple[int, int] | None = None) -> None:
+                       table: tuple[int, str] | None = None) -> None:
     """Refuse a declared point count the file cannot hold, before laspy allocates (and zeroes)
     ``declared * record`` bytes for it: LAS point records must all be in the file; LAZ ones must
-    fit in the ``chunking`` (chunks, points per chunk) of the chunk table when it is known, and
-    not decompress to more than :data:`_LAZ_MAX_RATIO` times the file's size."""
+    fit in the chunk ``table`` (the most points it holds, and how that was counted) when it was
+    read, and in the machine's memory."""
     size = path.stat().st_size
     need = declared * record
-    if laz and chunking is not None and declared > chunking[0] * chunking[1]:
-        msg = (f"{path}: header declares {declared} points, but its chunk table holds {chunking[0]} chunks "
-               f"of {chunking[1]} points ({chunking[0] * chunking[1]} at most)")
-        raise InvalidInputError(msg)
     if not laz:
         avail = size - start
         if avail < need:
             msg = (f"{path}: header declares {declared} points, file holds {max(avail, 0) // record} "
                    f"({avail} bytes of point records at {record} bytes each, need {need})")
             raise InvalidInputError(msg)
-    elif need > _LAZ_MAX_RATIO * size:
-        msg = (f"{path}: header declares {declared} points of {record} bytes ({need} bytes decompressed), "
-               f"more than {_LAZ_MAX_RATIO} times the file's {size} bytes (at most "
-               f"{_LAZ_MAX_RATIO * size // record} points; LAZ compresses a point repeated "
-               f"throughout about 3000 times)")
+        return
+    if table is not None and declared > table[0]:
+        msg = f"{path}: header declares {declared} points, but its chunk table holds {table[0]} at most ({table[1]})"
+        raise InvalidInputError(msg)
+    memory = _physical_memory()
+    if memory is not None and need > memory:
+        msg = (f"{path}: header declares {declared} points of {record} bytes, {need} bytes decompressed, more "
+               f"than the {memory} bytes of memory this machine has")
         raise InvalidInputError(msg)
 
 
@@ -778,12 +803,12 @@ def _read_las(path: Path) -> NDArray[np.float64]:
     if laz and not laspy.LazBackend.detect_available():
         msg = f"{path}: reading .laz needs a LAZ backend for laspy: pip install lazrs"
         raise InvalidInputError(msg)
-    chunking = _check_las_records(path, laz)
+    table = _check_las_records(path, laz)
     try:
         with laspy.open(path) as reader:
             declared = int(reader.header.point_count)
             _check_point_count(path, laz, declared, int(reader.header.point_format.size),
-                               int(reader.header.offset_to_point_data), chunking)
+                               int(reader.header.offset_to_point_data), table)
             las = reader.read()  # allocates the declared count's records, then fills them
     except InvalidInputError:
         raise

@@ -92,7 +92,8 @@ def test_npy_header_with_a_bad_escape_warns_of_nothing(tmp_path: Path, extra: st
     with warnings.catch_warnings(record=True) as seen:
         warnings.simplefilter("always")
         if extra:
-            with pytest.raises(InvalidInputError, match="a.npy: not a readable .npy array"):
+            with pytest.raises(InvalidInputError, match=r"a.npy: not a readable .npy array \(its header holds a "
+                                                         r"backslash at byte 17, which no numeric"):
                 read_points(p)
         else:
             np.testing.assert_array_equal(read_points(p), np.arange(6.0).reshape(2, 3))
@@ -104,6 +105,38 @@ def test_npy_and_text(tmp_path: Path) -> None:
     np.testing.assert_array_equal(read_points(tmp_path / "a.npy"), PTS)
     np.savetxt(tmp_path / "a.xyz", PTS)
     np.testing.assert_allclose(read_points(tmp_path / "a.xyz"), PTS)
+
+
+@pytest.mark.parametrize("kind", ["ply", "pcd", "pcd_compressed", "npy"])
+def test_a_signalling_nan_reads_as_nan_without_a_warning(tmp_path: Path, kind: str) -> None:
+    """float32 rows with a signalling NaN: numpy's cast to float64 warned ("invalid value
+    encountered in cast"), in the fresh-clone run from a mutated PLY; the row reads as NaN."""
+    pts = PTS.astype("<f4")
+    words = pts.view("<u4").copy()
+    words[3, 0] = 0x7FA00000
+    snan = words.view("<f4")
+    p = tmp_path / f"s.{kind.split('_')[0]}"
+    if kind == "ply":
+        p.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 50\nproperty float x\n"
+                      b"property float y\nproperty float z\nend_header\n" + snan.tobytes())
+    elif kind == "npy":
+        np.save(p, snan)
+    else:
+        mode = "binary_compressed" if kind == "pcd_compressed" else "binary"
+        head = ("VERSION .7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 50\nHEIGHT 1\n"
+                f"VIEWPOINT 0 0 0 1 0 0 0\nPOINTS 50\nDATA {mode}\n").encode()
+        if mode == "binary":
+            body = snan.tobytes()
+        else:  # fields one after another, stored as an LZF block of literal runs only
+            plain = np.ascontiguousarray(snan.T).tobytes()
+            lzf = b"".join(bytes([len(plain[i:i + 32]) - 1]) + plain[i:i + 32] for i in range(0, len(plain), 32))
+            body = struct.pack("<II", len(lzf), len(plain)) + lzf
+        p.write_bytes(head + body)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        got = read_points(p)
+    assert np.isnan(got[3, 0]) and np.isfinite(np.delete(got, 3, axis=0)).all()
+    np.testing.assert_allclose(np.delete(got, 3, axis=0), np.delete(PTS, 3, axis=0), rtol=1e-6)
 
 
 def test_kitti_bin(tmp_path: Path) -> None:
@@ -239,7 +272,8 @@ def test_ply_list_element_larger_than_the_file_is_refused_at_once(tmp_path: Path
     p.write_bytes(three)  # 3 rows of 4 bytes fit in 28; the second's 7 items do not
     with pytest.raises(InvalidInputError,
                        match=(r"the file ends inside element 'face' \(declared 3 rows\), before the "
-                              rf"vertices: row 1 runs past its {len(three)} bytes$")):
+                              rf"vertices: row 1 runs past its {len(three)} bytes \(list property "
+                              r"'vertex_indices' declares 7 items of 4 bytes\)$")):
         read_points(p)
 
 
@@ -569,33 +603,67 @@ def test_laz_point_count_beyond_its_chunk_table_is_refused_before_decompressing(
     p = tmp_path / "a.laz"
     _las_claiming(p, version, point_format, count)
     with pytest.raises(InvalidInputError,
-                       match=(rf"a.laz: header declares {count} points, but its chunk table holds 1 chunks "
-                              rf"of 50000 points \(50000 at most\)$")):
+                       match=(rf"a.laz: header declares {count} points, but its chunk table holds 50000 at most "
+                              rf"\(1 chunks of 50000 points\)$")):
         read_points(p)
 
 
-def test_laz_point_count_beyond_any_compression_is_refused_before_decompressing(tmp_path: Path) -> None:
-    """With chunks as large as lazrs takes (2^24 points), the chunk table allows 16.7 million
-    points: the count is then bounded by the decompressed size against the file's."""
-    p = tmp_path / "a.laz"
-    count = 10**6
-    record = _las_claiming(p, "1.2", 3, count)
+def _laz_variable_chunks(path: Path, n: int, monkeypatch: pytest.MonkeyPatch) -> int:
+    """Write ``n`` equal points as LAZ in chunks of variable size (lazrs writes all of them in
+    one), through laspy with its lazrs backend told so; the point record length."""
+    laspy = _laspy_or_skip(laz=True)
+    import lazrs
+
+    backend = pytest.importorskip("laspy._compression.lazrsbackend")
+    if not hasattr(backend, "lazrs"):
+        pytest.skip("this laspy's lazrs backend is laid out differently")
+
+    class _Variable:
+        @staticmethod
+        def new_for_compression(*args: Any) -> Any:
+            return lazrs.LazVlr.new_for_compression(*args[:2], True)
+
+    shim = type("lazrs", (), {"LazVlr": _Variable, "LasZipCompressor": lazrs.LasZipCompressor,
+                              "ParLasZipCompressor": lazrs.ParLasZipCompressor})
+    las = laspy.LasData(laspy.LasHeader(point_format=3, version="1.2"))
+    las.X = las.Y = las.Z = np.zeros(n, dtype=np.int32)
+    with monkeypatch.context() as m:
+        m.setattr(backend, "lazrs", shim)
+        las.write(str(path), laz_backend=laspy.LazBackend.Lazrs)
+    return int(las.header.point_format.size)
+
+
+def test_laz_of_variable_chunks_is_bounded_by_their_counts(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """One variable-size chunk of 300,000 equal points compresses about 10,000 times: read whole.
+    The same file claiming one point more than its chunk holds is refused."""
+    p = tmp_path / "v.laz"
+    record = _laz_variable_chunks(p, 300_000, monkeypatch)
     data = bytearray(p.read_bytes())
-    (header_size,) = struct.unpack_from("<H", data, 94)
-    assert data[header_size + 2:header_size + 16].rstrip(b"\0") == b"laszip encoded"
-    struct.pack_into("<I", data, header_size + 54 + 12, 2**24)  # the laszip record's chunk size
+    assert 300_000 * record > 5000 * len(data)  # compressed more than 5000 times
+    np.testing.assert_array_equal(read_points(p), np.zeros((300_000, 3)))  # offsets 0, scale any
+    struct.pack_into("<I", data, 107, 300_001)
     p.write_bytes(bytes(data))
-    size = p.stat().st_size
-    with pytest.raises(InvalidInputError,
-                       match=(rf"a.laz: header declares {count} points of {record} bytes "
-                              rf"\({count * record} bytes decompressed\), more than 10000 times the file's "
-                              rf"{size} bytes \(at most {10000 * size // record} points; ")):
+    with pytest.raises(InvalidInputError, match=(r"v.laz: header declares 300001 points, but its chunk table holds "
+                                                 r"300000 at most \(1 chunks of variable size\)$")):
         read_points(p)
 
 
-def test_laz_of_one_point_repeated_is_within_the_compression_bound(tmp_path: Path) -> None:
-    """The best LASzip compresses (equal points: 2600 times for 300000, 2900 for 10 million)
-    still reads."""
+def test_laz_points_beyond_the_machines_memory_are_refused(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A count the chunk table allows is still refused when its records would not fit in memory
+    (here a machine of 1 MB, faked)."""
+    from registration import io as scan_io
+
+    p = tmp_path / "a.laz"
+    record = _las_claiming(p, "1.2", 3, 50_000)
+    monkeypatch.setattr(scan_io, "_physical_memory", lambda: 10**6)
+    with pytest.raises(InvalidInputError,
+                       match=(rf"a.laz: header declares 50000 points of {record} bytes, {50_000 * record} bytes "
+                              r"decompressed, more than the 1000000 bytes of memory this machine has$")):
+        read_points(p)
+
+
+def test_laz_of_one_point_repeated_is_read(tmp_path: Path) -> None:
+    """What LASzip compresses best (equal points: 2600 times for 300000 in fixed chunks) reads."""
     laspy = _laspy_or_skip(laz=True)
     las = laspy.LasData(laspy.LasHeader(point_format=3, version="1.2"))
     las.X = las.Y = las.Z = np.zeros(300_000, dtype=np.int32)
