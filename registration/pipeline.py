@@ -153,8 +153,9 @@ class ValidationConfig(Settings):
     max_rival_ratio: float | None = Field(0.8, gt=0, le=1)
     # A rival with at least this share of the raw agreement (and far enough away) is refined and
     # judged by its fitness against max_rival_ratio; below max_rival_ratio of the raw agreement it
-    # must also keep this share of the accepted pose's inliers after ICP (at max_rival_ratio or
-    # above: only the strong rivals are refined, as before 0.5 was the default). A cube's 24 turns split
+    # must also keep this share of the accepted pose's inliers after ICP. Set to max_rival_ratio
+    # or above, only rivals with that share of the raw agreement are refined (the rule before
+    # this setting existed). A cube's 24 turns split
     # the matches among them: its best rival had 0.61-0.77 of the raw agreement, and kept all of
     # the fitness and 0.81 and more of the inliers
     rival_refine_ratio: float = Field(0.5, gt=0, le=1)
@@ -811,9 +812,9 @@ def _hypothesis(level: _Scale, fine: _Scale, cfg: RegistrationConfig, timings: d
     if val.max_rival_ratio is not None and all(checks.values()):
         rival = _rival(src_d, tgt_d, corr, t_glob, inl, glob, level.voxel, cfg)
         if rival is not None:
-            t_rival = rival.pop("transformation")
+            t_rival, strong = rival.pop("transformation"), rival.pop("strong")
             if rival["ambiguous"]:
-                # a strong rival by its raw agreement: refined, does it stand as the accepted pose
+                # a rival with enough raw agreement: refined, does it stand as the accepted pose
                 # does? (a 50 % crop of a 3DMatch room has wrong turns with 0.9x the agreement that
                 # fall to a fitness of 0.33 under ICP against the right pose's 0.55; a symmetric
                 # scene's twin keeps all of it)
@@ -825,7 +826,7 @@ def _hypothesis(level: _Scale, fine: _Scale, cfg: RegistrationConfig, timings: d
                 # inliers, another street's rival 0.87 of the fitness at 0.295, and the wrong pose
                 # of each pair was trusted while the rival had to pass both)
                 ambiguous = fit_r >= val.max_rival_ratio * fit
-                if rival["ratio"] < val.max_rival_ratio:
+                if not strong:
                     # a weaker rival by its raw agreement must keep the features' support too: a
                     # cube's turns, which split the matches, kept 0.81-1.0 of the inliers; a
                     # simulated street seen turned by 174 degrees, 0.2 (and 0.92 of the fitness)
@@ -868,9 +869,10 @@ def _rival(src_d: FloatArray, tgt_d: FloatArray, corr: Correspondences, t_glob: 
            explained: NDArray[np.bool_], glob: RansacResult, voxel: float,
            cfg: RegistrationConfig) -> dict[str, Any] | None:
     """The best pose among the correspondences the accepted pose does not explain (``explained``
-    False) (the global estimate again, seeded alike, for at most as many samples as the first took),
-    compared with the accepted one by its raw agreement (``ambiguous``: far enough away and
-    agreeing enough, before refinement); None when too few are left or none is found."""
+    False) (the global estimate again, seeded alike, for as many samples as the first took or
+    1000, more for uniform samples: see below), compared with the accepted one by its raw
+    agreement (``ambiguous``: far enough away and agreeing enough to be refined; ``strong``: at
+    least ``max_rival_ratio`` of it); None when too few are left or none is found."""
     gcfg, val = cfg.global_, cfg.validation
     assert val.max_rival_ratio is not None
     rest = np.flatnonzero(~explained)
@@ -903,6 +905,7 @@ def _rival(src_d: FloatArray, tgt_d: FloatArray, corr: Correspondences, t_glob: 
     apart = rotation > val.max_refine_rotation_deg or shift > val.rival_separation * voxel
     return {"inliers": int(found.num_inliers), "ratio": round(float(ratio), 4), "rotation_deg": round(rotation, 3),
             "shift": round(shift, 4), "ambiguous": bool(apart and ratio >= gate),
+            "strong": bool(ratio >= val.max_rival_ratio),
             "transformation": t_rival}
 
 

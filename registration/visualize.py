@@ -374,11 +374,13 @@ _H2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + b"\x00\x00\x00\x04\x00\x00\x
 def check_viewer_url(url: str, what: str = "connect", *, timeout: float = 2.0) -> None:
     """Raise :class:`InvalidInputError` for a rerun viewer URL that is malformed, where nothing
     listens, or where what listens does not answer as a viewer's gRPC server does (an HTTP/2
-    SETTINGS frame within ``timeout`` seconds), when the URL gives a port. Rerun itself keeps
+    SETTINGS frame within ``timeout`` seconds; for ``rerun+http://`` URLs, the TLS ones are only
+    connected to), when the URL gives a port. Rerun itself keeps
     retrying an absent viewer for 7 s, then fails the recording; on a listener that is not a
     viewer (an HTTP/1 server, a port that only accepts) it waited for ever when the recording
     ended."""
     import socket
+    import time
     import urllib.parse
 
     if not url.startswith(_VIEWER_URL_PREFIXES):
@@ -400,20 +402,27 @@ def check_viewer_url(url: str, what: str = "connect", *, timeout: float = 2.0) -
     except OSError as exc:
         msg = f"{what} {url}: no rerun viewer answers there ({exc.strerror or exc})"
         raise InvalidInputError(msg) from None
-    head = b""
+    if not url.startswith("rerun+http://"):  # TLS (rerun:// is rerun+https://): the connection says enough
+        conn.close()
+        return
+    head, ended = b"", "nothing"
+    deadline = time.monotonic() + timeout
     with conn:
         try:
             conn.sendall(_H2_PREFACE)
             while len(head) < 9:
+                conn.settimeout(max(deadline - time.monotonic(), 1e-3))  # one deadline, however it trickles
                 got = conn.recv(9 - len(head))
                 if not got:
+                    ended = "nothing, then closed the connection"
                     break
                 head += got
-        except OSError:  # a timeout, a reset: what was read says
-            pass
+        except OSError as exc:  # a timeout, a reset: what was read says
+            if not isinstance(exc, TimeoutError):
+                ended = f"nothing, then {exc.strerror or exc}"
     # a frame header: 24-bit length, type 4 (SETTINGS), flags, stream 0
     if len(head) < 9 or head[3] != 4 or head[5:9] != b"\x00\x00\x00\x00":
-        said = "nothing" if not head else repr(head[:9])
+        said = ended if not head else repr(head[:9])
         msg = (f"{what} {url}: something listens there but is not a rerun viewer "
                f"(it answered an HTTP/2 greeting with {said} within {timeout:g} s)")
         raise InvalidInputError(msg)

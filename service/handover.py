@@ -96,10 +96,12 @@ class Block:
                     log.warning("no shared block of %d bytes (%s): scans go through the pipe", want, why)
                     self._warned = True
                 return None
+        shm = self._shm
+        assert shm is not None  # made above, or the pipe was chosen
         for name, arr in given.items():
             off, shape, dtype = layout[name]
-            np.ndarray(tuple(shape), dtype=np.dtype(dtype), buffer=self._shm.buf, offset=off)[...] = arr
-        return {"name": self._shm.name, "arrays": layout}
+            np.ndarray(tuple(shape), dtype=np.dtype(dtype), buffer=shm.buf, offset=off)[...] = arr
+        return {"name": shm.name, "arrays": layout}
 
     def drop(self) -> None:
         """Unlink the block (a worker's mapping of it stays valid until closed)."""
@@ -131,7 +133,7 @@ def _backed(size: int) -> shared_memory.SharedMemory:
         if hasattr(os, "posix_fallocate") and fd >= 0:
             os.posix_fallocate(fd, 0, size)
         else:
-            np.frombuffer(shm.buf, dtype=np.uint8)[:] = 0
+            np.frombuffer(shm.buf, dtype=np.uint8)[:] = 0  # type: ignore[arg-type]  # buf is set while open
     except BaseException:
         _release(shm)
         raise

@@ -229,7 +229,7 @@ def test_streams_to_a_live_viewer_server(tmp_path: Path) -> None:
     assert not _alive_with(f"--port {port}"), "the rerun server outlived the test"
 
 
-@pytest.mark.parametrize("answer", [None, b"HTTP/1.0 400 Bad request\r\n\r\n"], ids=["silent", "http1"])
+@pytest.mark.parametrize("answer", [None, b"", b"HTTP/1.0 400 Bad request\r\n\r\n"], ids=["silent", "closes", "http1"])
 def test_a_listener_that_is_not_a_viewer_is_refused(answer: bytes | None) -> None:
     """A port that accepts and stays silent, or answers as an HTTP/1 server, is not a viewer:
     rerun's disconnect waited on such a one for ever. The check names what it answered."""
@@ -245,6 +245,8 @@ def test_a_listener_that_is_not_a_viewer_is_refused(answer: bytes | None) -> Non
             conn, _ = srv.accept()
             with conn:
                 conn.recv(64)
+                if answer == b"":
+                    return  # closed at once
                 if answer is not None:
                     conn.sendall(answer)
                 done.wait(5)
@@ -252,15 +254,17 @@ def test_a_listener_that_is_not_a_viewer_is_refused(answer: bytes | None) -> Non
         th = threading.Thread(target=serve, daemon=True)
         th.start()
         url = f"rerun+http://127.0.0.1:{port}/proxy"
-        said = "nothing" if answer is None else re.escape(repr(answer[:9]))
-        t0 = time.monotonic()
+        said = {None: "nothing", b"": "nothing, then closed the connection"}.get(answer) or re.escape(repr(answer[:9]))
         try:
-            with pytest.raises(InvalidInputError, match=f"not a rerun viewer .*answered .*with {said} within 0.5 s"):
+            with pytest.raises(InvalidInputError, match=rf"not a rerun viewer \(it answered an HTTP/2 greeting with "
+                                                        rf"{said} within 0.5 s\)$"):
                 check_viewer_url(url, timeout=0.5)
+            # a TLS URL is only connected to (the greeting would need the handshake first)
+            check_viewer_url(f"rerun+https://127.0.0.1:{port}/proxy", timeout=0.5)
         finally:
             done.set()
             th.join(5)
-        assert time.monotonic() - t0 < 3.0
+        assert not th.is_alive()
 
 
 def _end_group(proc: subprocess.Popen[bytes]) -> None:
