@@ -346,8 +346,8 @@ def _walk_list_rows(data: NDArray[np.uint8], pos: int, rows: int, sizes: NDArray
 
     Returns ``(end, row, prop, count)``: ``end`` >= 0 is the byte just past the last row; -1: the
     data ends inside row ``row`` (at property ``prop``, a list of ``count`` items, 0 when its count
-    itself is cut); -2: property ``prop`` of row ``row`` is a list of ``count`` < 0 items. A count's items are not read, so a walk takes as many steps as
-    the file has bytes at most."""
+    itself is cut); -2: property ``prop`` of row ``row`` is a list of ``count`` < 0 items. A
+    count's items are not read, so a walk takes as many steps as the file has bytes at most."""
     end = data.shape[0]
     for row in range(rows):
         for k in range(sizes.shape[0]):

@@ -374,11 +374,10 @@ _H2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + b"\x00\x00\x00\x04\x00\x00\x
 def check_viewer_url(url: str, what: str = "connect", *, timeout: float = 2.0) -> None:
     """Raise :class:`InvalidInputError` for a rerun viewer URL that is malformed, where nothing
     listens, or where what listens does not answer as a viewer's gRPC server does (an HTTP/2
-    SETTINGS frame within ``timeout`` seconds; for ``rerun+http://`` URLs, the TLS ones are only
-    connected to), when the URL gives a port. Rerun itself keeps
-    retrying an absent viewer for 7 s, then fails the recording; on a listener that is not a
-    viewer (an HTTP/1 server, a port that only accepts) it waited for ever when the recording
-    ended."""
+    SETTINGS frame within ``timeout`` seconds; asked of ``rerun+http://`` URLs, the TLS ones are
+    only connected to), when the URL gives a port. Rerun itself keeps retrying an absent viewer
+    for 7 s, then fails the recording; on a listener that is not a viewer (an HTTP/1 server, a
+    port that only accepts) it waited for ever when the recording ended."""
     import socket
     import time
     import urllib.parse
