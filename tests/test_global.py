@@ -115,6 +115,21 @@ def test_global_estimate_at_low_inlier_ratios(ratio: float) -> None:
         assert uniform.num_inliers < 0.5 * r.num_inliers
 
 
+def test_an_infinite_graph_bound_runs_on_to_the_iteration_limit(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The graph's odds of an all-inlier draw can be 0 (its bound infinite): the batch size was
+    then ceil(inf), an OverflowError out of register() (a simulated street at 6 cm voxels). The
+    run goes on to its limit instead and returns its best model."""
+    from registration import global_registration
+
+    monkeypatch.setattr(global_registration._CompatibilityRun, "stopping_bound", lambda self, mask, conf: float("inf"))
+    n = 2000
+    s = synthetic.correspondences(n, 0.95, 0.01, extent=20.0, seed=3)
+    r = estimate_global_transform(s.data[:, :3], s.data[:, 3:], _corr(n), 0.04, seed=4, sampler="compatibility",
+                                  graph_size=n, max_iterations=600)
+    assert r.stop_reason.value == "max_iterations" and r.num_iterations >= 600
+    assert_pose_close(r.transformation, s.model, rot_deg=0.5, trans=0.03)
+
+
 def test_auto_sampler_falls_back_to_the_graph_when_uniform_sampling_cannot_finish() -> None:
     n = 3000
     easy = synthetic.correspondences(n, 0.7, 0.01, seed=6)

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from registration import RegistrationConfig
 from registration.pairs import Pair
 from service.client import RegistrationClient
 from service.errors import ServiceError
@@ -391,10 +392,11 @@ def test_load_soak(services: dict[int, Served], pair: Pair, workers: int, capsys
 
 def test_overload_is_answered_busy_and_the_queue_stays_bounded(services: dict[int, Served], pair: Pair,
                                                                capsys: pytest.CaptureFixture[str]) -> None:
-    """16 queries at once on 2 workers and a queue of 8: the first 2 run (long deadlines), the
-    next 8 wait (a deadline of 1.5 s, which passes in the queue: ``deadline_exceeded``; on a
-    machine that registers KITTI in under 1.5 s some may run), the last 6 find the queue full
-    and are answered ``busy`` at once. Every query is answered once."""
+    """16 queries at once on 2 workers and a queue of 8: the first 2 run (long deadlines, and
+    seconds of work), the next 8 wait (a deadline of 1.5 s, which passes in the queue:
+    ``deadline_exceeded``; on a machine that registers KITTI at 10 cm voxels in under 1.5 s
+    some may run), the last 6 find the queue full and are answered ``busy`` at once. Every
+    query is answered once."""
     served = services[2]
     running, capacity = 2, 2 + QUEUE_SIZE
     flood = capacity + 6
@@ -419,8 +421,13 @@ def test_overload_is_answered_busy_and_the_queue_stays_bounded(services: dict[in
             first = first or time.monotonic() - sent_at
         got[k] = (answers, first)
 
+    # the first two keep their workers busy for seconds (10 cm voxels: 2.8 s here, against 0.3 s
+    # by default): the last six must find the queue full, and did not once in a fresh clone's run,
+    # where a worker took a queued request before they arrived
+    slow = RegistrationConfig(voxel_size=0.1)
     payloads = [encode_align_request(pair.source, pair.target, request_id=f"flood-{k}", dtype="<f4",
-                                     deadline_ms=60_000 if k < running else 1_500) for k in range(flood)]
+                                     deadline_ms=60_000 if k < running else 1_500,
+                                     config=slow if k < running else None) for k in range(flood)]
     watcher = threading.Thread(target=watch)
     collectors = []
     try:

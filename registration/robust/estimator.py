@@ -391,7 +391,9 @@ def run_prepared(
         if best_inl >= need and t >= max(bound, stop.min_iterations):
             reason = StopReason.CONFIDENCE
             break
-        if bound_each_batch and sampler_bound is not None and best_inl >= need:
+        if bound_each_batch and sampler_bound is not None and best_inl >= need and math.isfinite(bound):
+            # (an infinite bound, odds of 0 that a draw is all inliers, leaves the batch as it is:
+            # ceil(inf) raised OverflowError out of register() on a simulated street at 6 cm)
             # its bound is asked only between batches: the next one ends near it, not up to
             # twice past it (the graph sampler ran 8,160 samples on a bound of 5,993)
             batch = min(batch, max(_FIRST_BATCH, math.ceil(max(bound, stop.min_iterations) - t)))
