@@ -29,6 +29,7 @@ import logging
 import math
 import os
 import struct
+import threading
 import tokenize
 import warnings
 from dataclasses import dataclass, field
@@ -75,6 +76,9 @@ _NPY_HEADERS = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.form
                 (3, 0): np.lib.format.read_array_header_2_0}
 
 
+_NPY_WARNINGS = threading.Lock()  # held while a .npy header is parsed with its warnings off
+
+
 def _read_npy(path: Path) -> NDArray[np.float64]:
     head = _read_head(path, 12)
     if head[:6] != b"\x93NUMPY":  # np.load would open a zip archive (.npz) or unpickle instead
@@ -100,7 +104,11 @@ def _read_npy(path: Path) -> NDArray[np.float64]:
                f"{at + slash}, which no numeric array's header does)")
         raise InvalidInputError(msg)
     try:  # the header first: np.load allocates what it declares before reading the data
-        with path.open("rb") as fh:
+        # (ast's other warnings, "invalid decimal literal" for a header holding "1if", are kept
+        # from the caller; the filters are global, so one reader at a time changes them)
+        with path.open("rb") as fh, _NPY_WARNINGS, warnings.catch_warnings():
+            warnings.simplefilter("ignore", SyntaxWarning)
+            warnings.simplefilter("ignore", DeprecationWarning)
             version = np.lib.format.read_magic(fh)
             if version not in _NPY_HEADERS:
                 raise ValueError(f"format version {version[0]}.{version[1]} is not 1.0, 2.0 or 3.0")

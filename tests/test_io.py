@@ -100,6 +100,42 @@ def test_npy_header_with_a_bad_escape_warns_of_nothing(tmp_path: Path, extra: st
     assert not seen, [str(w.message) for w in seen]
 
 
+def test_npy_headers_that_ast_warns_of_are_read_without_a_warning_from_many_threads(tmp_path: Path) -> None:
+    """A header holding "1if" made ast warn (SyntaxWarning: invalid decimal literal; a fuzzer's
+    header). The warnings are off while numpy parses a header, one reader at a time: from 4
+    threads, no warning escapes and the process's filters are as they were."""
+    import threading
+    import warnings
+
+    header = "{'descr': '<f8', 'fortran_order': False, 'shape': (1if 1 else 0, 3), }"
+    header += " " * (-(10 + len(header) + 1) % 64) + "\n"
+    p = tmp_path / "a.npy"
+    p.write_bytes(b"\x93NUMPY\x01\x00" + struct.pack("<H", len(header)) + header.encode("latin1"))
+    filters = list(warnings.filters)
+    errors: list[BaseException] = []
+
+    def read() -> None:
+        for _ in range(50):
+            try:
+                read_points(p)
+            except InvalidInputError:
+                continue
+            except BaseException as exc:  # noqa: BLE001 - collected, asserted below
+                errors.append(exc)
+                return
+
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        threads = [threading.Thread(target=read) for _ in range(4)]
+        for th in threads:
+            th.start()
+        for th in threads:
+            th.join(60)
+        inner = list(warnings.filters)
+    assert not errors and not seen, (errors, [str(w.message) for w in seen])
+    assert inner[0][:3:2] == ("always", Warning) and warnings.filters == filters
+
+
 def test_npy_and_text(tmp_path: Path) -> None:
     np.save(tmp_path / "a.npy", np.hstack([PTS, np.ones((50, 1))]))
     np.testing.assert_array_equal(read_points(tmp_path / "a.npy"), PTS)
