@@ -34,7 +34,8 @@ from .robust.sampling import ProsacSampler
 from .settings import Settings
 from .matching import Correspondences
 
-__all__ = ["CompatibilitySampler", "compatibility_graph", "estimate_global_transform", "graph_candidates"]
+__all__ = ["CompatibilitySampler", "compatibility_graph", "estimate_global_transform", "graph_candidates",
+           "pose_hypotheses"]
 
 log = logging.getLogger(__name__)
 
@@ -432,3 +433,128 @@ def estimate_global_transform(
     if first is not None and first.score < second.score:
         return first
     return second
+
+
+@njit(cache=True, fastmath=True, parallel=True)
+def _inlier_counts(rot, trans, src, tgt, thr2):  # pragma: no cover - compiled
+    """For each of the (B, 3, 3) rotations and (B, 3) translations, how many correspondences
+    ``src[k] <-> tgt[k]`` it maps within ``sqrt(thr2)``; one thread per pose."""
+    b = rot.shape[0]
+    out = np.zeros(b, dtype=np.int64)
+    for h in prange(b):
+        r = rot[h]
+        t0, t1, t2 = trans[h, 0], trans[h, 1], trans[h, 2]
+        count = 0
+        for k in range(src.shape[0]):
+            x, y, z = src[k, 0], src[k, 1], src[k, 2]
+            d0 = r[0, 0] * x + r[0, 1] * y + r[0, 2] * z + t0 - tgt[k, 0]
+            d1 = r[1, 0] * x + r[1, 1] * y + r[1, 2] * z + t1 - tgt[k, 1]
+            d2 = r[2, 0] * x + r[2, 1] * y + r[2, 2] * z + t2 - tgt[k, 2]
+            if d0 * d0 + d1 * d1 + d2 * d2 <= thr2:
+                count += 1
+        out[h] = count
+    return out
+
+
+def _kabsch(src: FloatArray, tgt: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Least-squares rotations (B, 3, 3) and translations (B, 3) mapping each (B, K, 3) ``src``
+    onto ``tgt`` (Kabsch, reflections excluded)."""
+    cs, ct = src.mean(axis=1, keepdims=True), tgt.mean(axis=1, keepdims=True)
+    h = np.einsum("bki,bkj->bij", src - cs, tgt - ct)
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(np.einsum("bij,bjk->bik", u, vt)))
+    d[d == 0] = 1.0
+    vt[:, 2, :] *= d[:, None]
+    rot = np.einsum("bji,bkj->bik", vt, u)  # V diag(1, 1, d) U^T
+    trans = ct[:, 0] - np.einsum("bij,bj->bi", rot, cs[:, 0])
+    return rot, trans
+
+
+def pose_hypotheses(source_points: Any, target_points: Any, correspondences: Correspondences,
+                    threshold: float, *, separation: float, count: int = 32, samples: int = 20_000,
+                    graph_size: int = 1500, min_rotation_deg: float = 10.0,
+                    seed: int | np.random.Generator | None = None) -> list[tuple[FloatArray, int]]:
+    """Up to ``count`` distinct poses the correspondences support, best supported first: the
+    local maxima of the inlier count, where :func:`estimate_global_transform` returns only the
+    highest. For scenes whose right pose is not the best supported one (a 30 % crop of an indoor
+    fragment: the floor on the floor, turned, gathers more matches than the right pose).
+
+    ``samples`` triples are drawn from the compatibility graph of ``graph_size``
+    correspondences as :class:`CompatibilitySampler` draws them and fitted; by their inlier count
+    (within ``threshold``), each is refitted twice to its inliers unless a pose already kept is
+    within ``min_rotation_deg`` and ``separation`` (scan units) of it, and kept when it still
+    differs from all of them (at most ``8 * count`` refits). Returns ``(4x4 T_target_source,
+    inliers)`` pairs; fewer than 3 correspondences, or no compatible triple among them, give an
+    empty list."""
+    src = validate_points(source_points, (3,), "source_points")
+    tgt = validate_points(target_points, (3,), "target_points")
+    m = len(correspondences)
+    if not (math.isfinite(threshold) and threshold > 0 and math.isfinite(separation) and separation > 0):
+        msg = f"pose_hypotheses needs threshold and separation > 0, got {threshold} and {separation}"
+        raise InvalidInputError(msg)
+    if count < 1 or samples < 1 or graph_size < 3:
+        msg = (f"pose_hypotheses needs count >= 1, samples >= 1 and graph_size >= 3, got {count}, {samples} "
+               f"and {graph_size}")
+        raise InvalidInputError(msg)
+    if m < 3:
+        return []
+    if correspondences.source_idx.max() >= src.shape[0] or correspondences.target_idx.max() >= tgt.shape[0]:
+        msg = f"correspondences index past the clouds ({src.shape[0]} source, {tgt.shape[0]} target points)"
+        raise InvalidInputError(msg)
+    rng = as_generator(seed)
+    cs = np.take(src, correspondences.source_idx, axis=0)
+    ct = np.take(tgt, correspondences.target_idx, axis=0)
+    tol = 2.0 * threshold
+    members = graph_candidates(cs, ct, correspondences.quality, tol, graph_size, rng)
+    adjacent, indptr, indices = _graph(cs[members], ct[members], tol)
+    deg = np.diff(indptr).astype(np.float64)
+    w = np.where(deg >= 2, deg, 0.0) ** 2.0
+    if w.sum() <= 0:
+        return []
+    cdf = np.cumsum(w / w.sum())
+    cdf[-1] = 1.0
+    drawn = np.zeros((samples, 3), dtype=np.int64)
+    _draw_compatible(cdf, indptr, indices, adjacent, int(rng.integers(2**31)), 8, drawn)
+    rows = members[drawn]
+    rot, trans = _kabsch(cs[rows], ct[rows])
+    ok = np.isfinite(rot).all(axis=(1, 2)) & np.isfinite(trans).all(axis=1)
+    rot, trans = np.ascontiguousarray(rot[ok]), np.ascontiguousarray(trans[ok])
+    thr2 = float(threshold) ** 2
+    counts = _inlier_counts(rot, trans, cs, ct, thr2)
+    cos_min = math.cos(math.radians(min_rotation_deg))
+    kept_r: list[FloatArray] = []
+    kept_t: list[FloatArray] = []
+    out: list[tuple[FloatArray, int]] = []
+
+    def known(r: FloatArray, t: FloatArray) -> bool:
+        if not kept_r:
+            return False
+        cos = (np.einsum("kij,ij->k", np.asarray(kept_r), r) - 1.0) / 2.0  # cos of the angle between
+        near = (cos >= cos_min) & (np.linalg.norm(np.asarray(kept_t) - t, axis=1) <= separation)
+        return bool(near.any())
+
+    refits = 0
+    for k in np.argsort(-counts, kind="stable"):
+        if counts[k] < 3 or len(out) >= count or refits >= 8 * count:
+            break
+        r, t = rot[k], trans[k]
+        if known(r, t):
+            continue
+        refits += 1
+        for _ in range(2):
+            inl = np.einsum("ij,kj->ki", r, cs) + t - ct
+            inl = np.einsum("ki,ki->k", inl, inl) <= thr2
+            if inl.sum() < 3:
+                break
+            rr, tt = _kabsch(cs[inl][None], ct[inl][None])
+            r, t = rr[0], tt[0]
+        if known(r, t):
+            continue
+        moved = np.einsum("ij,kj->ki", r, cs) + t - ct
+        n_inl = int((np.einsum("ki,ki->k", moved, moved) <= thr2).sum())
+        pose = np.eye(4)
+        pose[:3, :3], pose[:3, 3] = r, t
+        kept_r.append(r)
+        kept_t.append(t)
+        out.append((pose, n_inl))
+    return out

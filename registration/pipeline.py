@@ -37,6 +37,7 @@ __all__ = [
     "GlobalConfig",
     "RefineConfig",
     "ValidationConfig",
+    "RecoveryConfig",
     "RegistrationResult",
     "register",
     "prepare_target",
@@ -162,6 +163,21 @@ class ValidationConfig(Settings):
     rival_separation: float = Field(3.0, gt=0)  # voxels of the scale the estimate came from
 
 
+class RecoveryConfig(Settings):
+    """The last search, when no scale's estimate validates: the ``poses`` best supported distinct
+    poses of the coarsest scale's correspondences (not only the best), each refined by ICP at
+    that scale and ranked by feature agreement (how many source points meet, under the pose, a
+    target point with a like FPFH descriptor, at the finest scale); the ``refined`` first are
+    refined to the finest scale and the best replaces the estimate when it agrees more. The
+    result stays ``success=False``: this is the best estimate, not a validated one (on a 30 %
+    crop of a 3DMatch fragment the right pose ranked 13th to 27th of 40 by its matches and first
+    by agreement, 433-485 points against at most 346). ``poses=0`` turns the search off."""
+
+    poses: int = Field(32, ge=0, le=1000)
+    samples: int = Field(20_000, ge=1, le=10_000_000)  # compatible triples drawn
+    refined: int = Field(6, ge=1, le=1000)
+
+
 class RegistrationConfig(Settings):
     """Everything :func:`register` can be told. ``voxel_size`` (scan units) sets the scale of
     every stage; None chooses it from the scans' extent and density."""
@@ -178,6 +194,7 @@ class RegistrationConfig(Settings):
     global_: GlobalConfig = Field(GlobalConfig(), alias="global")
     refine: RefineConfig = RefineConfig()
     validation: ValidationConfig = ValidationConfig()
+    recovery: RecoveryConfig = RecoveryConfig()
 
     model_config = Settings.model_config | {"populate_by_name": True}
 
@@ -279,6 +296,8 @@ class _Scale:
         self._normals: dict[str, FloatArray] = {}
         self._features: dict[str, NDArray[np.float32]] = {}
         self._target_tree: Any = None
+        self._unit_features: tuple[NDArray[np.float32], NDArray[np.float32], float] | None = None
+        self.correspondences: Correspondences | None = None  # the matches of the last attempt here
 
     @classmethod
     def with_target(cls, src: FloatArray, level: TargetLevel, fcfg: FeatureConfig) -> _Scale:
@@ -323,6 +342,27 @@ class _Scale:
             self._features[name] = compute_fpfh(self.points(name), self.normals(name),
                                                 self.fcfg.fpfh_radius * self.voxel, self.fcfg.fpfh_max_nn)
         return self._features[name]
+
+
+    def agreement(self, t: FloatArray, dist: float, seed: int | None) -> int:
+        """Feature agreement of the pose ``t``: how many source points, moved by it, have a
+        target point within ``dist`` whose FPFH descriptor (unit length) is as close to theirs
+        as the closest tenth of random source-target pairs (1,000 drawn with ``seed``). Under the
+        right pose the overlap's points meet their own surroundings; a wrong pose that lays
+        planes on planes meets unlike edges and corners."""
+        if self._unit_features is None:
+            fs, ft = (np.asarray(self.features(k), dtype=np.float32) for k in ("source", "target"))
+            fs = fs / np.maximum(np.linalg.norm(fs, axis=1, keepdims=True), 1e-12)
+            ft = ft / np.maximum(np.linalg.norm(ft, axis=1, keepdims=True), 1e-12)
+            rng = np.random.default_rng(seed)
+            pick_s, pick_t = rng.integers(len(fs), size=1000), rng.integers(len(ft), size=1000)
+            pairs = np.linalg.norm(fs[pick_s] - ft[pick_t], axis=1)
+            self._unit_features = (fs, ft, float(np.quantile(pairs, 0.1)))
+        fs, ft, close = self._unit_features
+        moved = self.points("source") @ t[:3, :3].T + t[:3, 3]
+        d, idx = self.target_tree().query(moved, distance_upper_bound=dist)
+        hit = np.flatnonzero(np.isfinite(d))
+        return int((np.linalg.norm(fs[hit] - ft[idx[hit]], axis=1) < close).sum())
 
 
 _NO_VISUALIZER = Visualizer()
@@ -553,6 +593,10 @@ def register(source: Any, target: Any, config: RegistrationConfig | None = None,
         if result.success:
             break
     assert result is not None  # scales is never empty
+    if not result.success and cfg.recovery.poses > 0:
+        tried = [scales[s] for s in sorted(scales, reverse=True) if scales[s].correspondences is not None]
+        if tried:
+            result = _recover(tried[0], fine, cfg, timings, result)
     diag.update(result.diagnostics)
     timings["total"] = time.perf_counter() - t_all
     return finish(_result(result.transformation, result.fitness, result.inlier_rmse,
@@ -684,6 +728,7 @@ def _attempt(level: _Scale, fine: _Scale, cfg: RegistrationConfig, timings: dict
     if matched.correspondences is None:
         return failed(f"features: {n_src} source / {n_tgt} target points have any neighbours")
     corr = matched.correspondences
+    level.correspondences = corr
     n_corr = len(corr)
 
     src_d, tgt_d = level.points("source"), level.points("target")
@@ -840,6 +885,70 @@ def _hypothesis(level: _Scale, fine: _Scale, cfg: RegistrationConfig, timings: d
     if not ok:
         diag["failure"] = "validation: " + ", ".join(k for k, v in checks.items() if not v)
     return _result(t_ref, fit, rmse, n_corr, final_inliers, ok, info, {}, dict(diag))
+
+
+def _recover(level: _Scale, fine: _Scale, cfg: RegistrationConfig, timings: dict[str, float],
+             result: RegistrationResult) -> RegistrationResult:
+    """``result``, or the best pose by feature agreement of :class:`RecoveryConfig`'s search on
+    ``level``'s correspondences; unvalidated either way (``success`` False)."""
+    from .global_registration import pose_hypotheses
+    from .refine import _cloud, _icp_step
+
+    rc, rcfg = cfg.recovery, cfg.refine
+    corr = level.correspondences
+    assert corr is not None
+    src_d, tgt_d = level.points("source"), level.points("target")
+    t0 = time.perf_counter()
+    try:
+        poses = pose_hypotheses(src_d, tgt_d, corr, cfg.global_.threshold * level.voxel, count=rc.poses,
+                                samples=rc.samples, graph_size=cfg.global_.graph_size,
+                                separation=cfg.validation.rival_separation * level.voxel,
+                                min_rotation_deg=cfg.validation.max_refine_rotation_deg, seed=cfg.seed)
+    except (NoConsensusError, InvalidInputError):
+        poses = []
+    _add_time(timings, "global", t0)
+    if not poses:
+        return result
+    dist = cfg.global_.threshold * fine.voxel
+
+    def agreement(t: FloatArray) -> int:
+        t0 = time.perf_counter()
+        n = fine.agreement(t, dist, cfg.seed)
+        _add_time(timings, "validate", t0)
+        return n
+
+    # ICP at the search's own scale first (a few ms each), as _refine's first step
+    t0 = time.perf_counter()
+    coarse: list[FloatArray] = [pose for pose, _ in poses]
+    if rcfg.method != "none" and level is not fine:
+        src_pc = _cloud(src_d, level.normals("source") if rcfg.method == "gicp" else None)
+        tgt_pc = _cloud(tgt_d, level.normals("target") if rcfg.method != "kiss" else None)
+        coarse = [_icp_step(src_pc, tgt_pc, pose, rcfg.distance * level.voxel, level.voxel, rcfg.method,
+                            rcfg.max_iterations, True, convergence=rcfg.convergence)[0] for pose in coarse]
+    _add_time(timings, "refine", t0)
+    ranked = sorted(range(len(coarse)), key=lambda i: -agreement(coarse[i]))[:rc.refined]
+    before = agreement(np.asarray(result.transformation))
+    best: tuple[int, tuple[FloatArray, float, float, int, FloatArray]] | None = None
+    for i in ranked:
+        t0 = time.perf_counter()
+        refined = _refine(level, fine, coarse[i], rcfg, {}, None)
+        _add_time(timings, "refine", t0)
+        n = agreement(refined[0])
+        if best is None or n > best[0]:
+            best = (n, refined)
+    assert best is not None
+    diag = dict(result.diagnostics)
+    diag["recovery"] = {"poses": len(poses), "refined": len(ranked), "agreement": best[0],
+                        "previous_agreement": before, "replaced": best[0] > before}
+    if best[0] <= before:
+        return _result(result.transformation, result.fitness, result.inlier_rmse, result.num_correspondences,
+                       result.num_inliers, False, result.information, {}, diag)
+    t_ref, fit, rmse, _, info = best[1]
+    n_inl = int(_agreeing(src_d, tgt_d, corr, t_ref, rcfg.distance * level.voxel).sum())
+    # the checks and rival in diag are the replaced estimate's
+    why = diag.get("failure", "no estimate validated")
+    diag["failure"] = f"{why}; returned: the recovery search's pose, not validated"
+    return _result(t_ref, fit, rmse, len(corr), n_inl, False, info, {}, diag)
 
 
 def _estimate(src_d: FloatArray, tgt_d: FloatArray, corr: Correspondences, voxel: float, cfg: RegistrationConfig, *,

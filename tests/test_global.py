@@ -11,10 +11,11 @@ from registration.global_registration import (
     CompatibilitySampler,
     compatibility_graph,
     estimate_global_transform,
+    pose_hypotheses,
 )
 from registration.matching import Correspondences
 
-from .conftest import assert_pose_close
+from .conftest import assert_pose_close, rotation_error_deg
 
 
 def _corr(n: int) -> Correspondences:
@@ -215,3 +216,58 @@ def test_global_estimate_errors() -> None:
         estimate_global_transform(s.data[:, :3], s.data[:, 3:], _corr(100), 0.04, sampler="magic")
     with pytest.raises(InvalidInputError, match=r"tolerance must be positive"):
         compatibility_graph(s.data[:, :3], s.data[:, 3:], 0.0)
+
+
+def _two_motions(seed: int, n_a: int, n_b: int, n_out: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Correspondences of which ``n_a`` follow one rigid motion, ``n_b`` another and ``n_out``
+    none; (source, target, motion a, motion b)."""
+    rng = np.random.default_rng(seed)
+    motions = []
+    for _ in range(2):
+        t = np.eye(4)
+        t[:3, :3] = synthetic.random_rotation(rng)
+        t[:3, 3] = rng.uniform(-2.0, 2.0, 3)
+        motions.append(t)
+    src = rng.uniform(-5.0, 5.0, (n_a + n_b + n_out, 3))
+    tgt = rng.uniform(-5.0, 5.0, src.shape)
+    for t, rows in ((motions[0], slice(0, n_a)), (motions[1], slice(n_a, n_a + n_b))):
+        tgt[rows] = src[rows] @ t[:3, :3].T + t[:3, 3] + rng.normal(0.0, 0.01, (rows.stop - rows.start, 3))
+    return src, tgt, motions[0], motions[1]
+
+
+def test_pose_hypotheses_return_each_supported_motion_best_first() -> None:
+    """Two motions planted among 90 % outliers: the best supported first, the second as a
+    distinct pose of its own (correspondence RANSAC returns only the first)."""
+    src, tgt, t_a, t_b = _two_motions(5, 60, 40, 900)
+    found = pose_hypotheses(src, tgt, _corr(len(src)), 0.05, count=8, samples=20_000, separation=0.3, seed=0)
+    assert 2 <= len(found) <= 8
+    (pose_a, n_a), (pose_b, n_b) = found[0], found[1]
+    assert_pose_close(pose_a, t_a, rot_deg=0.5, trans=0.02)
+    assert_pose_close(pose_b, t_b, rot_deg=0.5, trans=0.02)
+    assert 55 <= n_a <= 62 and 36 <= n_b <= 42 and all(n <= n_b for _, n in found[2:])
+    again = pose_hypotheses(src, tgt, _corr(len(src)), 0.05, count=8, samples=20_000, separation=0.3, seed=0)
+    assert all(np.array_equal(p, q) and m == n for (p, m), (q, n) in zip(found, again, strict=True))
+    assert len(pose_hypotheses(src, tgt, _corr(len(src)), 0.05, count=1, separation=0.3, seed=0)) == 1
+
+
+def test_pose_hypotheses_keep_poses_apart() -> None:
+    """Every pair of poses returned differs by the rotation or the separation asked."""
+    src, tgt, _, _ = _two_motions(6, 50, 30, 500)
+    found = pose_hypotheses(src, tgt, _corr(len(src)), 0.05, count=20, samples=5000, separation=0.5,
+                            min_rotation_deg=10.0, seed=1)
+    for i, (p, _) in enumerate(found):
+        for q, _ in found[:i]:
+            assert rotation_error_deg(p[:3, :3], q[:3, :3]) > 10.0 or np.linalg.norm(p[:3, 3] - q[:3, 3]) > 0.5
+
+
+def test_pose_hypotheses_on_too_few_correspondences_and_bad_arguments() -> None:
+    src = np.zeros((2, 3))
+    assert pose_hypotheses(src, src, _corr(2), 0.05, separation=0.3) == []
+    s = synthetic.correspondences(50, 0.5, 0.01, seed=3)
+    a, b = s.data[:, :3], s.data[:, 3:]
+    with pytest.raises(InvalidInputError, match=r"threshold and separation > 0, got -1\.0 and 0\.3"):
+        pose_hypotheses(a, b, _corr(50), -1.0, separation=0.3)
+    with pytest.raises(InvalidInputError, match=r"count >= 1, samples >= 1 and graph_size >= 3, got 0, 10 and 1500"):
+        pose_hypotheses(a, b, _corr(50), 0.05, count=0, samples=10, separation=0.3)
+    with pytest.raises(InvalidInputError, match=r"index past the clouds \(40 source, 50 target points\)"):
+        pose_hypotheses(a[:40], b, _corr(50), 0.05, separation=0.3)

@@ -289,6 +289,50 @@ def test_success_is_only_claimed_when_right_on_a_hard_partial_overlap(pairs: dic
     assert solved >= min_solved
 
 
+def _crop(pair: Pair, share: float) -> Pair:
+    keep = pair.source[:, 0] >= np.quantile(pair.source[:, 0], 1.0 - share)
+    return Pair(pair.name, pair.source[keep], pair.target, pair.T_target_source, pair.rot_tol_deg, pair.trans_tol)
+
+
+def test_the_recovery_search_finds_the_pose_of_a_30_percent_crop(pairs: dict[str, Pair]) -> None:
+    """A 30 % crop of a 3DMatch fragment: wrong poses gather more of the matches than the right
+    one, so no scale's estimate is right, and none validates. The recovery search ranks the
+    distinct poses by feature agreement and returns the right one from every displacement here,
+    unvalidated; with the search off, the estimate is wrong."""
+    pair = pairs["3dmatch_4_0"]
+    part = _crop(pair, 0.3)
+    for seed in range(3):
+        moved, t_true = displaced(part, np.random.default_rng(seed))
+        res = register(moved, pair.target)
+        re, te = _errors(np.asarray(res.transformation), t_true, pair.T_target_source)
+        rec = res.diagnostics["recovery"]
+        assert re < pair.rot_tol_deg and te < pair.trans_tol, (seed, re, te, rec)
+        assert not res.success and rec["replaced"] and rec["agreement"] > rec["previous_agreement"], rec
+        assert res.diagnostics["failure"].endswith("returned: the recovery search's pose, not validated")
+        if seed == 0:
+            off = register(moved, pair.target, RegistrationConfig(recovery={"poses": 0}))
+            re, te = _errors(np.asarray(off.transformation), t_true, pair.T_target_source)
+            assert not (re < pair.rot_tol_deg and te < pair.trans_tol) and "recovery" not in off.diagnostics
+
+
+def test_feature_agreement_prefers_the_right_pose() -> None:
+    """The recovery search's measure: under the right pose many source points meet a target point
+    with a like descriptor, under a turned one few do."""
+    from registration.pipeline import FeatureConfig, _Scale
+
+    source, target, t_true = _scene_pair(3)
+    cs, ct = source.mean(axis=0), target.mean(axis=0)
+    scale = _Scale(source - cs, target - ct, 0.4, FeatureConfig())
+    right = np.eye(4)
+    right[:3, :3] = t_true[:3, :3]
+    right[:3, 3] = t_true[:3, :3] @ cs + t_true[:3, 3] - ct  # t_true between the centred clouds
+    turn = np.eye(4)
+    turn[:2, :2] = [[0.0, -1.0], [1.0, 0.0]]  # 90 degrees about z, after the right pose
+    good, bad = scale.agreement(right, 0.6, 0), scale.agreement(turn @ right, 0.6, 0)
+    assert good > 3 * max(bad, 1), (good, bad)
+    assert scale.agreement(right, 0.6, 0) == good  # the descriptors' threshold is drawn once, seeded
+
+
 def test_prepared_target_gives_the_same_result() -> None:
     """A target prepared once (a map) and reused: the result of registering to the raw target
     at the same voxel size, with none of the target's work in the timings."""
