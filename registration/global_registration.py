@@ -435,6 +435,9 @@ def estimate_global_transform(
     return second
 
 
+_CHUNK = 50_000  # samples fitted at once by pose_hypotheses
+
+
 @njit(cache=True, fastmath=True, parallel=True)
 def _inlier_counts(rot, trans, src, tgt, thr2):  # pragma: no cover - compiled
     """For each of the (B, 3, 3) rotations and (B, 3) translations, how many correspondences
@@ -474,7 +477,7 @@ def pose_hypotheses(source_points: Any, target_points: Any, correspondences: Cor
                     threshold: float, *, separation: float, count: int = 32, samples: int = 20_000,
                     graph_size: int = 1500, min_rotation_deg: float = 10.0,
                     seed: int | np.random.Generator | None = None) -> list[tuple[FloatArray, int]]:
-    """Up to ``count`` distinct poses the correspondences support, best supported first: the
+    """Up to ``count`` distinct poses the correspondences support, most inliers first: the
     local maxima of the inlier count, where :func:`estimate_global_transform` returns only the
     highest. For scenes whose right pose is not the best supported one (a 30 % crop of an indoor
     fragment: the floor on the floor, turned, gathers more matches than the right pose).
@@ -485,16 +488,20 @@ def pose_hypotheses(source_points: Any, target_points: Any, correspondences: Cor
     within ``min_rotation_deg`` and ``separation`` (scan units) of it, and kept when it still
     differs from all of them (at most ``8 * count`` refits). Returns ``(4x4 T_target_source,
     inliers)`` pairs; fewer than 3 correspondences, or no compatible triple among them, give an
-    empty list."""
+    empty list. Memory: 100 bytes per sample beyond the graph's, the fits in chunks."""
     src = validate_points(source_points, (3,), "source_points")
     tgt = validate_points(target_points, (3,), "target_points")
     m = len(correspondences)
     if not (math.isfinite(threshold) and threshold > 0 and math.isfinite(separation) and separation > 0):
         msg = f"pose_hypotheses needs threshold and separation > 0, got {threshold} and {separation}"
         raise InvalidInputError(msg)
-    if count < 1 or samples < 1 or graph_size < 3:
-        msg = (f"pose_hypotheses needs count >= 1, samples >= 1 and graph_size >= 3, got {count}, {samples} "
-               f"and {graph_size}")
+    whole = all(isinstance(v, (int, np.integer)) for v in (count, samples, graph_size))
+    if not whole or count < 1 or samples < 1 or graph_size < 3:
+        msg = (f"pose_hypotheses needs integers count >= 1, samples >= 1 and graph_size >= 3, got {count}, "
+               f"{samples} and {graph_size}")
+        raise InvalidInputError(msg)
+    if not (math.isfinite(min_rotation_deg) and 0.0 <= min_rotation_deg <= 180.0):
+        msg = f"pose_hypotheses needs min_rotation_deg in [0, 180], got {min_rotation_deg}"
         raise InvalidInputError(msg)
     if m < 3:
         return []
@@ -513,14 +520,17 @@ def pose_hypotheses(source_points: Any, target_points: Any, correspondences: Cor
         return []
     cdf = np.cumsum(w / w.sum())
     cdf[-1] = 1.0
-    drawn = np.zeros((samples, 3), dtype=np.int64)
-    _draw_compatible(cdf, indptr, indices, adjacent, int(rng.integers(2**31)), 8, drawn)
-    rows = members[drawn]
-    rot, trans = _kabsch(cs[rows], ct[rows])
-    ok = np.isfinite(rot).all(axis=(1, 2)) & np.isfinite(trans).all(axis=1)
-    rot, trans = np.ascontiguousarray(rot[ok]), np.ascontiguousarray(trans[ok])
     thr2 = float(threshold) ** 2
-    counts = _inlier_counts(rot, trans, cs, ct, thr2)
+    rot = np.empty((samples, 3, 3))
+    trans = np.empty((samples, 3))
+    counts = np.empty(samples, dtype=np.int64)
+    for a in range(0, samples, _CHUNK):  # the (chunk, 3, 3) temporaries of the fits: 40 MB a chunk
+        drawn = np.zeros((min(_CHUNK, samples - a), 3), dtype=np.int64)
+        _draw_compatible(cdf, indptr, indices, adjacent, int(rng.integers(2**31)), 8, drawn)
+        rows = members[drawn]
+        r, t = _kabsch(cs[rows], ct[rows])
+        rot[a:a + len(rows)], trans[a:a + len(rows)] = r, t
+        counts[a:a + len(rows)] = _inlier_counts(r, t, cs, ct, thr2)
     cos_min = math.cos(math.radians(min_rotation_deg))
     kept_r: list[FloatArray] = []
     kept_t: list[FloatArray] = []
@@ -557,4 +567,5 @@ def pose_hypotheses(source_points: Any, target_points: Any, correspondences: Cor
         kept_r.append(r)
         kept_t.append(t)
         out.append((pose, n_inl))
+    out.sort(key=lambda found: -found[1])  # by the refitted poses' counts (stable: ties in draw order)
     return out

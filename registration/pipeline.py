@@ -164,17 +164,20 @@ class ValidationConfig(Settings):
 
 
 class RecoveryConfig(Settings):
-    """The last search, when no scale's estimate validates: the ``poses`` best supported distinct
-    poses of the coarsest scale's correspondences (not only the best), each refined by ICP at
-    that scale and ranked by feature agreement (how many source points meet, under the pose, a
-    target point with a like FPFH descriptor, at the finest scale); the ``refined`` first are
-    refined to the finest scale and the best replaces the estimate when it agrees more. The
-    result stays ``success=False``: this is the best estimate, not a validated one (on a 30 %
-    crop of a 3DMatch fragment the right pose ranked 13th to 27th of 40 by its matches and first
-    by agreement, 433-485 points against at most 346). ``poses=0`` turns the search off."""
+    """The last search, when no scale's estimate validates: up to ``poses`` distinct poses that
+    the coarsest scale's correspondences support (local maxima of their inlier count, not only
+    the highest: :func:`~registration.global_registration.pose_hypotheses`), each refined by ICP
+    at that scale and ranked by feature agreement (how many source points meet, under the pose,
+    a target point with a like FPFH descriptor, at the finest scale).
+    The ``refined`` first are refined to the finest scale; the one that then agrees most
+    replaces the estimate when it agrees more than it. The result stays ``success=False``: the
+    best estimate, not a validated one. On a 30 % crop of a 3DMatch fragment, turned floors
+    gather more matches than the right pose; by agreement the right pose led in each of the
+    benchmark's three displacements, 430-470 points against 344-440 for the next (the right
+    turn 1.6 m off, in two of them). ``poses=0`` turns the search off."""
 
     poses: int = Field(32, ge=0, le=1000)
-    samples: int = Field(20_000, ge=1, le=10_000_000)  # compatible triples drawn
+    samples: int = Field(20_000, ge=1, le=200_000)  # compatible triples drawn: 0.1 s and 2 MB per 20,000
     refined: int = Field(6, ge=1, le=1000)
 
 
@@ -208,9 +211,10 @@ class RegistrationResult:
     the feature correspondences and ``num_inliers`` those the final transform explains (within
     ``refine.distance`` voxel sizes of the scale they were matched at: the matched points are
     that scale's voxel centroids, so the finest scale's distance would be too strict for them);
-    ``success`` the validity test (when False, ``transformation`` is the last pose refused at
-    the finest scale tried, or the translation between the scans' centroids when that scale
-    estimated none); ``information`` the 6x6 information matrix of the final inliers;
+    ``success`` the validity test (when False, ``transformation`` is the recovery search's pose
+    when it agreed more, see :class:`RecoveryConfig` and ``diagnostics["recovery"]``, else the
+    last pose refused at the finest scale tried, or the translation between the scans'
+    centroids when that scale estimated none); ``information`` the 6x6 information matrix of the final inliers;
     ``timings`` seconds per stage; ``diagnostics`` what each stage found.
     """
 
@@ -350,19 +354,29 @@ class _Scale:
         as the closest tenth of random source-target pairs (1,000 drawn with ``seed``). Under the
         right pose the overlap's points meet their own surroundings; a wrong pose that lays
         planes on planes meets unlike edges and corners."""
+        from .features import valid_feature_mask
+
         if self._unit_features is None:
             fs, ft = (np.asarray(self.features(k), dtype=np.float32) for k in ("source", "target"))
             fs = fs / np.maximum(np.linalg.norm(fs, axis=1, keepdims=True), 1e-12)
             ft = ft / np.maximum(np.linalg.norm(ft, axis=1, keepdims=True), 1e-12)
-            rng = np.random.default_rng(seed)
-            pick_s, pick_t = rng.integers(len(fs), size=1000), rng.integers(len(ft), size=1000)
-            pairs = np.linalg.norm(fs[pick_s] - ft[pick_t], axis=1)
-            self._unit_features = (fs, ft, float(np.quantile(pairs, 0.1)))
+            # all-zero descriptors (no neighbours within the radius) say nothing and would agree
+            # with each other: they stay out of the pairs and out of the count (NaN distance)
+            fs[~valid_feature_mask(fs)] = np.nan
+            ft[~valid_feature_mask(ft)] = np.nan
+            ok_s, ok_t = np.flatnonzero(np.isfinite(fs[:, 0])), np.flatnonzero(np.isfinite(ft[:, 0]))
+            close = 0.0
+            if ok_s.size and ok_t.size:
+                rng = np.random.default_rng(seed)
+                pick_s, pick_t = rng.choice(ok_s, size=1000), rng.choice(ok_t, size=1000)
+                close = float(np.quantile(np.linalg.norm(fs[pick_s] - ft[pick_t], axis=1), 0.1))
+            self._unit_features = (fs, ft, close)
         fs, ft, close = self._unit_features
         moved = self.points("source") @ t[:3, :3].T + t[:3, 3]
         d, idx = self.target_tree().query(moved, distance_upper_bound=dist)
         hit = np.flatnonzero(np.isfinite(d))
-        return int((np.linalg.norm(fs[hit] - ft[idx[hit]], axis=1) < close).sum())
+        with np.errstate(invalid="ignore"):
+            return int((np.linalg.norm(fs[hit] - ft[idx[hit]], axis=1) < close).sum())
 
 
 _NO_VISUALIZER = Visualizer()
@@ -907,8 +921,15 @@ def _recover(level: _Scale, fine: _Scale, cfg: RegistrationConfig, timings: dict
     except (NoConsensusError, InvalidInputError):
         poses = []
     _add_time(timings, "global", t0)
+    diag = dict(result.diagnostics)
     if not poses:
-        return result
+        diag["recovery"] = {"poses": 0, "replaced": False}
+        return _result(result.transformation, result.fitness, result.inlier_rmse, result.num_correspondences,
+                       result.num_inliers, False, result.information, {}, diag)
+    t0 = time.perf_counter()  # (the finest scale's features exist unless scales leaves 1.0 out)
+    for name in ("source", "target"):
+        fine.features(name)
+    _add_time(timings, "features", t0)
     dist = cfg.global_.threshold * fine.voxel
 
     def agreement(t: FloatArray) -> int:
@@ -928,16 +949,16 @@ def _recover(level: _Scale, fine: _Scale, cfg: RegistrationConfig, timings: dict
     _add_time(timings, "refine", t0)
     ranked = sorted(range(len(coarse)), key=lambda i: -agreement(coarse[i]))[:rc.refined]
     before = agreement(np.asarray(result.transformation))
-    best: tuple[int, tuple[FloatArray, float, float, int, FloatArray]] | None = None
+    best: tuple[int, tuple[FloatArray, float, float, int, FloatArray], dict[str, Any]] | None = None
     for i in ranked:
         t0 = time.perf_counter()
-        refined = _refine(level, fine, coarse[i], rcfg, {}, None)
+        icp: dict[str, Any] = {}
+        refined = _refine(level, fine, coarse[i], rcfg, icp, None)
         _add_time(timings, "refine", t0)
         n = agreement(refined[0])
         if best is None or n > best[0]:
-            best = (n, refined)
+            best = (n, refined, icp)
     assert best is not None
-    diag = dict(result.diagnostics)
     diag["recovery"] = {"poses": len(poses), "refined": len(ranked), "agreement": best[0],
                         "previous_agreement": before, "replaced": best[0] > before}
     if best[0] <= before:
@@ -945,7 +966,10 @@ def _recover(level: _Scale, fine: _Scale, cfg: RegistrationConfig, timings: dict
                        result.num_inliers, False, result.information, {}, diag)
     t_ref, fit, rmse, _, info = best[1]
     n_inl = int(_agreeing(src_d, tgt_d, corr, t_ref, rcfg.distance * level.voxel).sum())
-    # the checks and rival in diag are the replaced estimate's
+    # the checks and the rival in diag are the replaced estimate's; its scale and ICP are this one's
+    diag["scale_voxel_size"] = level.voxel
+    diag.pop("icp", None)
+    diag.update(best[2])
     why = diag.get("failure", "no estimate validated")
     diag["failure"] = f"{why}; returned: the recovery search's pose, not validated"
     return _result(t_ref, fit, rmse, len(corr), n_inl, False, info, {}, diag)

@@ -242,9 +242,15 @@ def test_pose_hypotheses_return_each_supported_motion_best_first() -> None:
     found = pose_hypotheses(src, tgt, _corr(len(src)), 0.05, count=8, samples=20_000, separation=0.3, seed=0)
     assert 2 <= len(found) <= 8
     (pose_a, n_a), (pose_b, n_b) = found[0], found[1]
-    assert_pose_close(pose_a, t_a, rot_deg=0.5, trans=0.02)
-    assert_pose_close(pose_b, t_b, rot_deg=0.5, trans=0.02)
-    assert 55 <= n_a <= 62 and 36 <= n_b <= 42 and all(n <= n_b for _, n in found[2:])
+    # refitted to all their inliers: far closer than a fit to three noisy points comes
+    assert_pose_close(pose_a, t_a, rot_deg=0.05, trans=0.005)
+    assert_pose_close(pose_b, t_b, rot_deg=0.05, trans=0.005)
+    assert 55 <= n_a <= 62 and 36 <= n_b <= 42
+    counts = [n for _, n in found]
+    assert counts == sorted(counts, reverse=True)
+    for pose, n in found:  # each count is the returned pose's own
+        moved = src @ pose[:3, :3].T + pose[:3, 3]
+        assert n == int((np.linalg.norm(moved - tgt, axis=1) <= 0.05).sum())
     again = pose_hypotheses(src, tgt, _corr(len(src)), 0.05, count=8, samples=20_000, separation=0.3, seed=0)
     assert all(np.array_equal(p, q) and m == n for (p, m), (q, n) in zip(found, again, strict=True))
     assert len(pose_hypotheses(src, tgt, _corr(len(src)), 0.05, count=1, separation=0.3, seed=0)) == 1
@@ -269,5 +275,43 @@ def test_pose_hypotheses_on_too_few_correspondences_and_bad_arguments() -> None:
         pose_hypotheses(a, b, _corr(50), -1.0, separation=0.3)
     with pytest.raises(InvalidInputError, match=r"count >= 1, samples >= 1 and graph_size >= 3, got 0, 10 and 1500"):
         pose_hypotheses(a, b, _corr(50), 0.05, count=0, samples=10, separation=0.3)
+    with pytest.raises(InvalidInputError, match=r"integers count >= 1.*got 2\.5, 20000 and 1500"):
+        pose_hypotheses(a, b, _corr(50), 0.05, count=2.5, separation=0.3)  # type: ignore[arg-type]
+    with pytest.raises(InvalidInputError, match=r"min_rotation_deg in \[0, 180\], got nan"):
+        pose_hypotheses(a, b, _corr(50), 0.05, separation=0.3, min_rotation_deg=float("nan"))
     with pytest.raises(InvalidInputError, match=r"index past the clouds \(40 source, 50 target points\)"):
         pose_hypotheses(a[:40], b, _corr(50), 0.05, separation=0.3)
+
+
+def test_pose_hypotheses_without_a_compatible_triple_is_empty() -> None:
+    """Correspondences whose lengths agree nowhere (a tolerance far below their spread) leave
+    the graph without a seed of degree 2: no pose, no error."""
+    rng = np.random.default_rng(9)
+    src, tgt = rng.uniform(-5, 5, (40, 3)), rng.uniform(-5, 5, (40, 3))
+    assert pose_hypotheses(src, tgt, _corr(40), 1e-6, separation=0.3, seed=0) == []
+
+
+def test_kabsch_is_the_least_squares_rotation_and_never_a_reflection() -> None:
+    """Batched fits against an SVD by hand and scipy, on noisy, planar and mirrored sets."""
+    from scipy.spatial.transform import Rotation
+
+    from registration.global_registration import _kabsch
+
+    rng = np.random.default_rng(10)
+    src = rng.normal(size=(200, 5, 3))
+    src[:50, :, 2] = 0.0  # planar sets: the smallest singular value is 0, a reflection fits as well
+    tgt = np.empty_like(src)
+    want = Rotation.random(200, random_state=11).as_matrix()
+    for b in range(200):
+        tgt[b] = src[b] @ want[b].T + rng.normal(0, 0.01, (5, 3)) + rng.normal(size=3)
+    tgt[150:, :, 0] *= -1.0  # mirrored targets: the best proper rotation is still wanted
+    rot, trans = _kabsch(src, tgt)
+    np.testing.assert_allclose(np.linalg.det(rot), 1.0, atol=1e-12)
+    np.testing.assert_allclose(np.einsum("bji,bjk->bik", rot, rot), np.broadcast_to(np.eye(3), rot.shape),
+                               atol=1e-12)
+    for b in range(200):
+        cs, ct = src[b].mean(axis=0), tgt[b].mean(axis=0)
+        ref, _ = Rotation.align_vectors(tgt[b] - ct, src[b] - cs)
+        np.testing.assert_allclose(rot[b], ref.as_matrix(), atol=1e-9)
+        np.testing.assert_allclose(trans[b], ct - rot[b] @ cs, atol=1e-9)
+    assert rotation_error_deg(rot[10], want[10]) < 1.0  # and right where the data is a rotation

@@ -330,7 +330,39 @@ def test_feature_agreement_prefers_the_right_pose() -> None:
     turn[:2, :2] = [[0.0, -1.0], [1.0, 0.0]]  # 90 degrees about z, after the right pose
     good, bad = scale.agreement(right, 0.6, 0), scale.agreement(turn @ right, 0.6, 0)
     assert good > 3 * max(bad, 1), (good, bad)
-    assert scale.agreement(right, 0.6, 0) == good  # the descriptors' threshold is drawn once, seeded
+    again = _Scale(source - cs, target - ct, 0.4, FeatureConfig())  # its own descriptors' threshold, seeded
+    assert again.agreement(right, 0.6, 0) == good
+
+
+def test_feature_agreement_leaves_blank_descriptors_out() -> None:
+    """Isolated points have all-zero FPFH rows, which would meet each other at distance 0: laid
+    on each other by a pose, they count for nothing."""
+    from registration.pipeline import FeatureConfig, _Scale
+
+    rng = np.random.default_rng(4)
+    lone = rng.uniform(-200.0, 200.0, (300, 3)) + np.array([0.0, 0.0, 500.0])  # 400 m apart: no neighbours
+    scale = _Scale(lone, lone.copy(), 0.4, FeatureConfig())
+    assert not scale.features("source").any()
+    assert scale.agreement(np.eye(4), 0.6, 0) == 0  # every point on itself, none counted
+
+
+def test_a_registration_that_validates_nowhere_keeps_a_right_estimate() -> None:
+    """Validation made impossible (fitness 1.0 required): nothing is trusted, the recovery search
+    runs and, the estimate so far being right, keeps it or returns one as right."""
+    source, target, t_true = _scene_pair(2)
+    strict = RegistrationConfig(validation={"min_fitness": 1.0})
+    res = register(source, target, strict)
+    rec = res.diagnostics["recovery"]
+    assert not res.success and rec["poses"] >= 1 and rec["agreement"] >= 1, rec
+    re, te = _errors(np.asarray(res.transformation), t_true)
+    assert re < 1.0 and te < 0.3, (re, te, rec)
+    assert set(res.timings) == {"preprocess", "features", "matching", "global", "refine", "validate", "total"}
+    off = register(source, target, RegistrationConfig(validation={"min_fitness": 1.0}, recovery={"poses": 0}))
+    assert "recovery" not in off.diagnostics and not off.success
+    # with the finest scale left out of the scales, its features are computed for the search and
+    # counted as features (0.4 s of them were counted as validation, against 0.05 s of its own)
+    coarse = register(source, target, RegistrationConfig(validation={"min_fitness": 1.0}, scales=(2.5,)))
+    assert coarse.timings["features"] > coarse.timings["validate"], coarse.timings
 
 
 def test_prepared_target_gives_the_same_result() -> None:

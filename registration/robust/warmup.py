@@ -39,8 +39,13 @@ def warmup() -> float:
     src = rng.random((64, 3))
     ransac(np.hstack([src, src + 1.0]), RigidTransform(edge_ratio=0.9), 0.1, verifier="sprt",
            stopping=few, seed=0, min_inliers=1)
+    from ..global_registration import pose_hypotheses
+    from ..matching import Correspondences
     from ..preprocess import voxel_downsample
 
     voxel_downsample(src, 0.5)
+    idx = np.arange(64, dtype=np.int64)
+    pose_hypotheses(src, src + 1.0, Correspondences(idx, idx, np.zeros(64), np.zeros(64)), 0.1, separation=0.1,
+                    count=2, samples=64, seed=0)
     _done = True
     return time.perf_counter() - t0
