@@ -336,7 +336,15 @@ def split_message(payload: bytes | bytearray | memoryview, limits: Limits = Limi
     if n < HEADER_SIZE:
         msg = f"message truncated: {n} bytes, the header alone needs {HEADER_SIZE}"
         raise _fail(msg)
-    magic, version, flags, mlen = _HEADER.unpack(buf[:HEADER_SIZE])
+    mlen = _metadata_length(buf[:HEADER_SIZE], n, limits)
+    return _metadata(buf[HEADER_SIZE:HEADER_SIZE + mlen]), buf[HEADER_SIZE + mlen:]
+
+
+def _metadata_length(head: bytes | bytearray | memoryview, n: int, limits: Limits) -> int:
+    """The metadata length that the ``HEADER_SIZE`` bytes ``head`` of an ``n``-byte payload
+    announce, once magic, version, flags and the length itself are checked; raises
+    :class:`ProtocolError`."""
+    magic, version, flags, mlen = _HEADER.unpack(head)
     if magic != MAGIC:
         msg = f"not a scanreg message: magic {bytes(magic)!r}, expected {MAGIC!r}"
         raise _fail(msg)
@@ -354,11 +362,15 @@ def split_message(payload: bytes | bytearray | memoryview, limits: Limits = Limi
         msg = (f"message truncated: the header announces {mlen} bytes of metadata, but only "
                f"{n - HEADER_SIZE} bytes follow it")
         raise _fail(msg)
+    return int(mlen)
+
+
+def _metadata(raw: bytes | bytearray | memoryview) -> dict[str, Any]:
+    """The metadata section ``raw`` as a JSON object; raises :class:`ProtocolError`."""
     try:
-        meta = json.loads(bytes(buf[HEADER_SIZE:HEADER_SIZE + mlen]).decode("utf-8"),
-                          parse_constant=_no_constant)
+        meta = json.loads(bytes(raw).decode("utf-8"), parse_constant=_no_constant)
     except UnicodeDecodeError as exc:
-        msg = f"metadata is not UTF-8 (byte {exc.start} of {mlen})"
+        msg = f"metadata is not UTF-8 (byte {exc.start} of {len(raw)})"
         raise _fail(msg) from None
     except (ValueError, RecursionError) as exc:
         msg = f"metadata is not valid JSON ({exc})"
@@ -366,7 +378,7 @@ def split_message(payload: bytes | bytearray | memoryview, limits: Limits = Limi
     if not isinstance(meta, dict):
         msg = f"metadata must be a JSON object, got {type(meta).__name__}"
         raise _fail(msg)
-    return meta, buf[HEADER_SIZE + mlen:]
+    return meta
 
 
 def peek_request_id(read: Callable[[int], bytes | bytearray | memoryview | None], size: int,
@@ -385,18 +397,15 @@ def peek_request_id(read: Callable[[int], bytes | bytearray | memoryview | None]
     head = read(HEADER_SIZE)
     if head is None or len(head) != HEADER_SIZE:
         return None
-    magic, version, flags, mlen = _HEADER.unpack(head)
-    if magic != MAGIC or version not in SUPPORTED_VERSIONS or flags != 0:
-        return None
-    if mlen > min(limits.max_metadata_bytes, PEEK_METADATA_BYTES) or HEADER_SIZE + mlen > size:
-        return None
-    whole = read(HEADER_SIZE + mlen)
-    if whole is None or len(whole) != HEADER_SIZE + mlen:
-        return None
-    try:
-        meta = json.loads(bytes(whole[HEADER_SIZE:]).decode("utf-8"), parse_constant=_no_constant)
-        return _request_id(meta) if isinstance(meta, dict) else None
-    except (UnicodeDecodeError, ValueError, RecursionError, ProtocolError):
+    try:  # the checks split_message makes, without raising
+        mlen = _metadata_length(head, size, limits)
+        if mlen > PEEK_METADATA_BYTES:
+            return None
+        whole = read(HEADER_SIZE + mlen)
+        if whole is None or len(whole) != HEADER_SIZE + mlen:
+            return None
+        return _request_id(_metadata(memoryview(whole)[HEADER_SIZE:]))
+    except ProtocolError:
         return None
 
 
