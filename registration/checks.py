@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import os
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -10,7 +12,7 @@ import numpy as np
 
 from .errors import InvalidInputError
 
-__all__ = ["positive_number", "integer_at_least", "existing_file"]
+__all__ = ["positive_number", "integer_at_least", "existing_file", "output_file"]
 
 
 def positive_number(value: Any, name: str) -> float:
@@ -47,3 +49,27 @@ def existing_file(path: str | Path) -> Path:
         msg = f"{p}: not a file"
         raise InvalidInputError(msg)
     return p
+
+
+def output_file(out: Path, inputs: Mapping[Path, str], what: str) -> None:
+    """Refuse an ``--out`` that is a folder, that exists and cannot be written, or that is one
+    of ``inputs`` (each path with how to name it; a link to it counts): writing ``what`` there
+    would destroy it. Checked before any work, so that a run does not end in a lost result."""
+    if out.is_dir():
+        msg = f"--out {out} is a folder; give a file for {what}"
+        raise InvalidInputError(msg)
+    try:
+        st = out.stat()
+    except OSError:
+        return  # nothing there yet
+    if not os.access(out, os.W_OK):
+        msg = f"--out {out} is not writable"
+        raise InvalidInputError(msg)
+    for path, name in inputs.items():
+        try:
+            other = path.stat()
+        except OSError:
+            continue
+        if (other.st_dev, other.st_ino) == (st.st_dev, st.st_ino):
+            msg = f"--out {out} is {name} ({path}): writing {what} would destroy it"
+            raise InvalidInputError(msg)

@@ -190,6 +190,7 @@ def align(
     Exit code 0: a trustworthy alignment; 3: the registration ran but found none (--out is then
     not written; --json still prints the untrusted result); 2: bad input.
     """
+    from .checks import output_file
     from .io import read_points
     from .pipeline import RegistrationConfig, register
     from .poses import read_pose, write_pose
@@ -198,7 +199,7 @@ def align(
     cfg = RegistrationConfig(voxel_size=voxel_size, seed=seed)
     _check_rerun(rerun, rerun_connect)
     if out is not None:
-        _check_out(out, source, target)
+        output_file(out, {source: "the source scan", target: "the target scan"}, "the 4x4 result")
     t_init = read_pose(init) if init is not None else None
     src = read_points(source)
     tgt = read_points(target)
@@ -221,17 +222,6 @@ def align(
         console.print(table)
     if not res.success:
         raise typer.Exit(EXIT_NO_RESULT)
-
-
-def _check_out(out: Path, *scans: Path) -> None:
-    """Refuse an ``--out`` that is a folder or one of the input ``scans``."""
-    if out.is_dir():
-        msg = f"--out {out} is a folder; give a file for the 4x4 result"
-        raise InvalidInputError(msg)
-    for scan in scans:
-        if out.exists() and scan.exists() and os.path.samefile(out, scan):
-            msg = f"--out {out} is the scan {scan}: writing the result would destroy it"
-            raise InvalidInputError(msg)
 
 
 @app.command()

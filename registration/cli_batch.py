@@ -51,7 +51,7 @@ from typing import IO, Annotated, Any
 
 import typer
 
-from .checks import positive_number
+from .checks import output_file, positive_number
 from .errors import InvalidInputError, NoConsensusError, ScanregError
 
 __all__ = ["BatchPair", "batch", "read_pairs"]
@@ -403,29 +403,12 @@ def batch(
 def _check_out(out: Path, pairs_file: Path, pairs: list[BatchPair]) -> None:
     """Refuse a results file that is a folder, that cannot be written, or that is the pairs file
     or one of the files it lists (the run would replace it)."""
-    if out.is_dir():
-        msg = f"--out {out} is a folder; give a file for the results"
-        raise InvalidInputError(msg)
-    try:
-        st = out.stat()
-    except OSError:
-        return  # nothing there yet
-    if not os.access(out, os.W_OK):
-        msg = f"--out {out} is not writable"
-        raise InvalidInputError(msg)
     inputs: dict[Path, str] = {pairs_file: "the pairs file"}
     for pair in pairs:
         for kind, path in (("source", pair.source), ("target", pair.target), ("init", pair.init)):
             if path is not None:
                 inputs.setdefault(path, f"the {kind} of pair {pair.id}")
-    for path, what in inputs.items():
-        try:
-            other = path.stat()
-        except OSError:
-            continue
-        if (other.st_dev, other.st_ino) == (st.st_dev, st.st_ino):
-            msg = f"--out {out} is {what} ({path}): writing the results would destroy it"
-            raise InvalidInputError(msg)
+    output_file(out, inputs, "the results")
 
 
 def _open_partial(out: Path, dest: Path) -> tuple[Path, IO[str]]:

@@ -199,9 +199,10 @@ def call(
         raise typer.BadParameter("give TARGET or --target-map (one of them)")
     positive_number(timeout, "--timeout")
     if out is not None:
-        from .cli import _check_out
+        from .checks import output_file
 
-        _check_out(out, source, *((target,) if target is not None else ()))
+        scans = {source: "the source scan"} | ({target: "the target scan"} if target is not None else {})
+        output_file(out, scans, "the 4x4 result")
     endpoints = tuple(connect) if connect else (DEFAULT_ENDPOINT,)
     try:
         tls = TlsConfig(root_ca_certificate=tls_root_ca, connect_certificate=tls_certificate,

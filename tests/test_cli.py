@@ -154,7 +154,7 @@ def test_align_out_refuses_a_folder_and_the_scans(align_scans: tuple[Path, np.nd
                     f"--out {tmp_path} is a folder")
     before = (d / "tgt.npy").read_bytes()
     _one_error_line(scanreg("align", str(d / "src.npy"), str(d / "tgt.npy"), "--out", str(d / "tgt.npy")),
-                    "would destroy it")
+                    f"--out {d / 'tgt.npy'} is the target scan ({d / 'tgt.npy'}): writing the 4x4 result would destroy it")
     assert (d / "tgt.npy").read_bytes() == before
 
 
