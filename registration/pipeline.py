@@ -876,8 +876,8 @@ def _hypothesis(level: _Scale, fine: _Scale, cfg: RegistrationConfig, timings: d
     if val.max_rival_ratio is not None and all(checks.values()):
         rival = _rival(src_d, tgt_d, corr, t_glob, inl, glob, level.voxel, cfg)
         if rival is not None:
-            t_rival, strong = rival.pop("transformation"), rival.pop("strong")
-            if rival["ambiguous"]:
+            t_rival, strong, worth = rival.pop("transformation"), rival.pop("strong"), rival.pop("refine")
+            if worth:
                 # a rival with enough raw agreement: refined, does it stand as the accepted pose
                 # does? (a 50 % crop of a 3DMatch room has wrong turns with 0.9x the agreement that
                 # fall to a fitness of 0.33 under ICP against the right pose's 0.55; a symmetric
@@ -1009,8 +1009,9 @@ def _rival(src_d: FloatArray, tgt_d: FloatArray, corr: Correspondences, t_glob: 
     """The best pose among the correspondences the accepted pose does not explain (``explained``
     False) (the global estimate again, seeded alike, for as many samples as the first took or
     1000, more for uniform samples: see below), compared with the accepted one by its raw
-    agreement (``ambiguous``: far enough away and agreeing enough to be refined; ``strong``: at
-    least ``max_rival_ratio`` of it); None when too few are left or none is found."""
+    agreement (``refine``: far enough away and agreeing enough to be refined; ``strong``: at
+    least ``max_rival_ratio`` of it; ``ambiguous`` False, the caller's verdict once it refined
+    the rival); None when too few are left or none is found."""
     gcfg, val = cfg.global_, cfg.validation
     assert val.max_rival_ratio is not None
     rest = np.flatnonzero(~explained)
@@ -1042,7 +1043,7 @@ def _rival(src_d: FloatArray, tgt_d: FloatArray, corr: Correspondences, t_glob: 
     ratio = found.num_inliers / max(glob.num_inliers, 1)
     apart = rotation > val.max_refine_rotation_deg or shift > val.rival_separation * voxel
     return {"inliers": int(found.num_inliers), "ratio": round(float(ratio), 4), "rotation_deg": round(rotation, 3),
-            "shift": round(shift, 4), "ambiguous": bool(apart and ratio >= gate),
+            "shift": round(shift, 4), "ambiguous": False, "refine": bool(apart and ratio >= gate),
             "strong": bool(ratio >= val.max_rival_ratio),
             "transformation": t_rival}
 
