@@ -75,7 +75,7 @@ def _recording(save: Path | None, connect: str | None, layout: str = "registrati
 
         sink = f"--rerun {save}" if save is not None else f"--rerun-connect {connect}"
         try:
-            vis = rerun_visualizer(save=save, connect=connect, layout=layout)
+            vis = rerun_visualizer(save=save, connect=connect, layout=layout, check=False)  # _check_rerun did
         except RuntimeError as exc:
             msg = f"{sink}: {_line(exc)}"
             raise InvalidInputError(msg) from None

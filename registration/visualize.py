@@ -430,11 +430,14 @@ def check_viewer_url(url: str, what: str = "connect", *, timeout: float = 2.0) -
 def rerun_visualizer(*, save: str | Path | None = None, connect: str | None = None,
                      application_id: str = "scanreg", recording_id: str | None = None,
                      max_points: int = 150_000, max_lines: int = 2_000, seed: int = 0,
-                     layout: str = "registration") -> RerunVisualizer:
+                     layout: str = "registration", check: bool = True) -> RerunVisualizer:
     """A :class:`RerunVisualizer` writing the recording to ``save`` (an ``.rrd`` file) or
     streaming it to a viewer at ``connect`` (``rerun+http://HOST:PORT/proxy``); exactly one.
 
-    Nothing is bound or reached but the file or address given.
+    Nothing is bound or reached but the file or address given. ``connect`` is first checked
+    with :func:`check_viewer_url` unless ``check`` is False (a caller that checked it already):
+    rerun would otherwise find an absent viewer out 7 s into the recording, and a listener that
+    is not a viewer never.
     """
     import uuid
 
@@ -455,6 +458,8 @@ def rerun_visualizer(*, save: str | Path | None = None, connect: str | None = No
         if not url.startswith(_VIEWER_URL_PREFIXES):
             msg = f"rerun URL must look like rerun+http://127.0.0.1:9876/proxy, got {url!r}"
             raise InvalidInputError(msg)
+        if check:
+            check_viewer_url(url)
         rec.connect_grpc(url)
     log.debug("rerun sink: %s", save or connect)
     return RerunVisualizer(rec, max_points=max_points, max_lines=max_lines, seed=seed, layout=layout)

@@ -147,6 +147,9 @@ def test_sink_arguments_are_checked(tmp_path: Path) -> None:
         rerun_visualizer(save=tmp_path / "missing" / "a.rrd")
     with pytest.raises(InvalidInputError, match="rerun URL must look like"):
         rerun_visualizer(connect="http://example.com:9876")
+    port = _free_port()  # nothing listens there: refused at once, not 7 s into the recording
+    with pytest.raises(InvalidInputError, match=f"127.0.0.1:{port}"):
+        rerun_visualizer(connect=f"rerun+http://127.0.0.1:{port}/proxy")
     import rerun as rr
 
     with pytest.raises(InvalidInputError, match="max_points and max_lines must be >= 1, got 0 and 5"):

@@ -130,7 +130,7 @@ class RerunSink:
             stem = re.sub(r"[^A-Za-z0-9_.-]+", "_", f"{case.suite}_{case.pair}_trial{case.trial}")
             path = self.folder / f"{stem}.rrd"
             return rerun_visualizer(save=path, seed=case.seed), path
-        return rerun_visualizer(connect=self.connect, seed=case.seed), None
+        return rerun_visualizer(connect=self.connect, seed=case.seed, check=False), None  # checked once
 
 
 class CaseContext:
