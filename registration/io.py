@@ -798,6 +798,9 @@ def _check_point_count(path: Path, laz: bool, declared: int, record: int, start:
         raise InvalidInputError(msg)
 
 
+_LAS_CHUNK_POINTS = 1 << 20  # LAS/LAZ points decoded at once (their records: tens of MB)
+
+
 def _read_las(path: Path) -> NDArray[np.float64]:
     """LAS/LAZ through laspy: the scaled coordinates ``X * scale + offset`` as float64."""
     laz = path.suffix.lower() == ".laz"
@@ -812,29 +815,38 @@ def _read_las(path: Path) -> NDArray[np.float64]:
         msg = f"{path}: reading .laz needs a LAZ backend for laspy: pip install lazrs"
         raise InvalidInputError(msg)
     table = _check_las_records(path, laz)
+    parts: list[NDArray[np.float64]] = []
     try:
         with laspy.open(path) as reader:
             declared = int(reader.header.point_count)
             _check_point_count(path, laz, declared, int(reader.header.point_format.size),
                                int(reader.header.offset_to_point_data), table)
-            las = reader.read()  # allocates the declared count's records, then fills them
+            scales = np.asarray(reader.header.scales, dtype=np.float64)
+            offsets = np.asarray(reader.header.offsets, dtype=np.float64)
+            # chunk by chunk, not reader.read(), which allocates the declared count's records
+            # first: a LAZ whose header and chunk table both lie stops at its first missing
+            # chunk with the memory of what it holds (10^9 points claimed by 10: 0.03 s)
+            for chunk in reader.chunk_iterator(_LAS_CHUNK_POINTS):
+                part = np.empty((len(chunk), 3), dtype=np.float64)
+                for c, raw in enumerate((chunk.X, chunk.Y, chunk.Z)):
+                    part[:, c] = np.asarray(raw, dtype=np.float64) * scales[c] + offsets[c]
+                parts.append(part)
     except InvalidInputError:
         raise
     except BaseException as exc:  # laspy raises LaspyException, ValueError, struct.error, ... for bad files
         if not _library_failure(exc):
             raise
-        msg = f"{path}: not a readable {path.suffix.lower()[1:].upper()} file ({type(exc).__name__}: {exc})"
+        held = sum(len(p) for p in parts)
+        got = f" after {held} of the {declared} points its header declares" if parts else ""
+        msg = f"{path}: not a readable {path.suffix.lower()[1:].upper()} file{got} ({type(exc).__name__}: {exc})"
         raise InvalidInputError(msg) from None
-    held = len(las.points)
+    held = sum(len(p) for p in parts)
     if held != declared:
         msg = f"{path}: header declares {declared} points, file holds {held}"
         raise InvalidInputError(msg)
-    scales = np.asarray(las.header.scales, dtype=np.float64)
-    offsets = np.asarray(las.header.offsets, dtype=np.float64)
-    out = np.empty((held, 3), dtype=np.float64)
-    for c, raw in enumerate((las.X, las.Y, las.Z)):
-        out[:, c] = np.asarray(raw, dtype=np.float64) * scales[c] + offsets[c]
-    return out
+    if len(parts) == 1:
+        return parts[0]
+    return np.concatenate(parts) if parts else np.empty((0, 3), dtype=np.float64)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -698,6 +698,49 @@ def test_laz_points_beyond_the_machines_memory_are_refused(tmp_path: Path, monke
         read_points(p)
 
 
+def test_a_laz_whose_header_and_chunk_table_both_lie_is_refused_in_little_memory(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A count no check before reading can refuse (the chunk table's bound and the memory check
+    made to pass, as a table that lies with its header would): the points are decoded chunk by
+    chunk, so the read stops at the first missing chunk. laspy's own read() allocated the
+    declared count's records first: 3.4 GB for 10^8 points."""
+    import tracemalloc
+
+    from registration import io as scan_io
+
+    p = tmp_path / "a.laz"
+    _las_claiming(p, "1.2", 3, 10**8)
+    monkeypatch.setattr(scan_io, "_check_las_records", lambda path, laz: None)
+    monkeypatch.setattr(scan_io, "_physical_memory", lambda: None)
+    tracemalloc.start()
+    try:
+        with pytest.raises(InvalidInputError, match=r"a.laz: not a readable LAZ file \("):
+            read_points(p)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 200 * 2**20, peak  # 10^8 records of 34 bytes would be 3.4 GB
+
+
+def test_las_read_in_chunks_is_whole(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Points decoded in several chunks come out whole and in order, LAS and LAZ."""
+    from registration import io as scan_io
+
+    monkeypatch.setattr(scan_io, "_LAS_CHUNK_POINTS", 1000)
+    for suffix in (".las", ".laz"):
+        laspy = _laspy_or_skip(suffix == ".laz")
+        las = laspy.LasData(laspy.LasHeader(point_format=3, version="1.2"))
+        las.header.scales = [0.01, 0.01, 0.01]
+        las.header.offsets = [100.0, -50.0, 3.0]
+        xyz = np.random.default_rng(5).integers(-10**6, 10**6, (4321, 3)).astype(np.int32)
+        las.X, las.Y, las.Z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+        las.write(str(tmp_path / f"c{suffix}"))
+        ref = laspy.read(str(tmp_path / f"c{suffix}"))  # laspy's own whole read, scaled
+        want = np.column_stack([np.asarray(ref.x), np.asarray(ref.y), np.asarray(ref.z)])
+        assert want.shape == (4321, 3) and np.ptp(want[:, 0]) > 1000.0
+        np.testing.assert_allclose(read_points(tmp_path / f"c{suffix}"), want, rtol=0, atol=1e-9)
+
+
 def test_laz_of_one_point_repeated_is_read(tmp_path: Path) -> None:
     """What LASzip compresses best (equal points: 2600 times for 300000 in fixed chunks) reads."""
     laspy = _laspy_or_skip(laz=True)
