@@ -60,8 +60,15 @@ def output_file(out: Path, inputs: Mapping[Path, str], what: str) -> None:
         raise InvalidInputError(msg)
     try:
         st = out.stat()
-    except OSError:
-        return  # nothing there yet
+    except OSError:  # nothing there yet: its folder must take it
+        folder = out.parent
+        if not folder.is_dir():
+            msg = f"--out {out}: folder {folder} does not exist"
+            raise InvalidInputError(msg) from None
+        if not os.access(folder, os.W_OK | os.X_OK):
+            msg = f"--out {out}: folder {folder} is not writable"
+            raise InvalidInputError(msg) from None
+        return
     if not os.access(out, os.W_OK):
         msg = f"--out {out} is not writable"
         raise InvalidInputError(msg)

@@ -174,8 +174,8 @@ class RecoveryConfig(Settings):
     best estimate, not a validated one. On a 30 % crop of a 3DMatch fragment, turned floors
     gather more matches than the right pose; by agreement the right pose led in each of the
     benchmark's three displacements, 430-470 points against 344-440 for the next (the right
-    turn 1.6 m off, in two of them). ``poses=0`` turns the search off; it does not start once
-    the registration has run for ``global.time_budget``."""
+    turn 1.6 m off, in two of them). ``poses=0`` turns the search off. ``global.time_budget``,
+    which bounds each run of the engine, does not bound it: its ``samples`` do."""
 
     poses: int = Field(32, ge=0, le=1000)
     samples: int = Field(20_000, ge=1, le=200_000)  # compatible triples drawn: 0.1 s and 2 MB per 20,000
@@ -610,11 +610,7 @@ def register(source: Any, target: Any, config: RegistrationConfig | None = None,
     assert result is not None  # scales is never empty
     if not result.success and cfg.recovery.poses > 0:
         tried = [scales[s] for s in sorted(scales, reverse=True) if scales[s].correspondences is not None]
-        budget = cfg.global_.time_budget
-        if budget is not None and time.perf_counter() - t_all >= budget:
-            # (the service sets the budget to the time left before the request's deadline)
-            diag["recovery"] = {"poses": 0, "replaced": False, "skipped": "time_budget"}
-        elif tried:
+        if tried:
             result = _recover(tried[0], fine, cfg, timings, result)
     diag.update(result.diagnostics)
     timings["total"] = time.perf_counter() - t_all

@@ -371,13 +371,14 @@ class RerunVisualizer(Visualizer):
 _H2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + b"\x00\x00\x00\x04\x00\x00\x00\x00\x00"
 
 
-def check_viewer_url(url: str, what: str = "connect", *, timeout: float = 2.0) -> None:
+def check_viewer_url(url: str, what: str = "connect", *, timeout: float = 2.0, wait: float = 0.0) -> None:
     """Raise :class:`InvalidInputError` for a rerun viewer URL that is malformed, where nothing
     listens, or where what listens does not answer as a viewer's gRPC server does (an HTTP/2
     SETTINGS frame within ``timeout`` seconds; asked of ``rerun+http://`` URLs, the TLS ones are
     only connected to), when the URL gives a port. Rerun itself keeps retrying an absent viewer
     for 7 s, then fails the recording; on a listener that is not a viewer (an HTTP/1 server, a
-    port that only accepts) it waited for ever when the recording ended."""
+    port that only accepts) it waited for ever when the recording ended. A refused connection is
+    tried again for ``wait`` seconds (a viewer that is still starting)."""
     import socket
     import time
     import urllib.parse
@@ -396,11 +397,17 @@ def check_viewer_url(url: str, what: str = "connect", *, timeout: float = 2.0) -
         raise InvalidInputError(msg)
     if port is None:  # rerun picks it: the recording's own errors tell
         return
-    try:
-        conn = socket.create_connection((host, port), timeout=timeout)
-    except OSError as exc:
-        msg = f"{what} {url}: no rerun viewer answers there ({exc.strerror or exc})"
-        raise InvalidInputError(msg) from None
+    give_up = time.monotonic() + wait
+    while True:
+        try:
+            conn = socket.create_connection((host, port), timeout=timeout)
+            break
+        except OSError as exc:
+            if isinstance(exc, ConnectionRefusedError) and time.monotonic() < give_up:
+                time.sleep(0.1)
+                continue
+            msg = f"{what} {url}: no rerun viewer answers there ({exc.strerror or exc})"
+            raise InvalidInputError(msg) from None
     if not url.startswith("rerun+http://"):  # TLS (rerun:// is rerun+https://): the connection says enough
         conn.close()
         return
@@ -435,9 +442,10 @@ def rerun_visualizer(*, save: str | Path | None = None, connect: str | None = No
     streaming it to a viewer at ``connect`` (``rerun+http://HOST:PORT/proxy``); exactly one.
 
     Nothing is bound or reached but the file or address given. ``connect`` is first checked
-    with :func:`check_viewer_url` unless ``check`` is False (a caller that checked it already):
-    rerun would otherwise find an absent viewer out 7 s into the recording, and a listener that
-    is not a viewer never.
+    with :func:`check_viewer_url`, a refused connection tried again for 5 s as rerun does (a
+    viewer that is still starting), unless ``check`` is False (a caller that checked it
+    already): rerun would otherwise find an absent viewer out 7 s into the recording, and a
+    listener that is not a viewer never.
     """
     import uuid
 
@@ -446,6 +454,8 @@ def rerun_visualizer(*, save: str | Path | None = None, connect: str | None = No
     if (save is None) == (connect is None):
         msg = "give exactly one rerun sink: save=FILE.rrd or connect=URL"
         raise InvalidInputError(msg)
+    if connect is not None and check:
+        check_viewer_url(str(connect), "rerun URL", wait=5.0)
     rec = rr.RecordingStream(application_id, recording_id=recording_id or str(uuid.uuid4()))
     if save is not None:
         path = Path(save)
@@ -458,8 +468,6 @@ def rerun_visualizer(*, save: str | Path | None = None, connect: str | None = No
         if not url.startswith(_VIEWER_URL_PREFIXES):
             msg = f"rerun URL must look like rerun+http://127.0.0.1:9876/proxy, got {url!r}"
             raise InvalidInputError(msg)
-        if check:
-            check_viewer_url(url)
         rec.connect_grpc(url)
     log.debug("rerun sink: %s", save or connect)
     return RerunVisualizer(rec, max_points=max_points, max_lines=max_lines, seed=seed, layout=layout)

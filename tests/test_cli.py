@@ -156,6 +156,9 @@ def test_align_out_refuses_a_folder_and_the_scans(align_scans: tuple[Path, np.nd
     _one_error_line(scanreg("align", str(d / "src.npy"), str(d / "tgt.npy"), "--out", str(d / "tgt.npy")),
                     f"--out {d / 'tgt.npy'} is the target scan ({d / 'tgt.npy'}): writing the 4x4 result would destroy it")
     assert (d / "tgt.npy").read_bytes() == before
+    missing = tmp_path / "nowhere" / "t.txt"  # refused before the registration, not after it
+    _one_error_line(scanreg("align", str(d / "src.npy"), str(d / "tgt.npy"), "--out", str(missing)),
+                    f"--out {missing}: folder {missing.parent} does not exist")
 
 
 def _closed_port() -> int:

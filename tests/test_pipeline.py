@@ -359,8 +359,6 @@ def test_a_registration_that_validates_nowhere_keeps_a_right_estimate() -> None:
     assert set(res.timings) == {"preprocess", "features", "matching", "global", "refine", "validate", "total"}
     off = register(source, target, RegistrationConfig(validation={"min_fitness": 1.0}, recovery={"poses": 0}))
     assert "recovery" not in off.diagnostics and not off.success
-    late = register(source, target, RegistrationConfig(validation={"min_fitness": 1.0}, global_={"time_budget": 1e-3}))
-    assert late.diagnostics["recovery"] == {"poses": 0, "replaced": False, "skipped": "time_budget"}
     # with the finest scale left out of the scales, its features are computed for the search and
     # counted as features (0.4 s of them were counted as validation, against 0.05 s of its own)
     coarse = register(source, target, RegistrationConfig(validation={"min_fitness": 1.0}, scales=(2.5,)))

@@ -147,8 +147,8 @@ def test_sink_arguments_are_checked(tmp_path: Path) -> None:
         rerun_visualizer(save=tmp_path / "missing" / "a.rrd")
     with pytest.raises(InvalidInputError, match="rerun URL must look like"):
         rerun_visualizer(connect="http://example.com:9876")
-    port = _free_port()  # nothing listens there: refused at once, not 7 s into the recording
-    with pytest.raises(InvalidInputError, match=f"127.0.0.1:{port}"):
+    port = _free_port()  # nothing listens there: refused once 5 s of retries end, not into the recording
+    with pytest.raises(InvalidInputError, match=f"rerun URL rerun\\+http://127.0.0.1:{port}/proxy: no rerun viewer"):
         rerun_visualizer(connect=f"rerun+http://127.0.0.1:{port}/proxy")
     import rerun as rr
 
@@ -160,6 +160,24 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+@pytest.mark.skipif(not Path(RERUN).exists(), reason="the rerun binary is not installed")
+def test_a_viewer_still_starting_is_waited_for(tmp_path: Path) -> None:
+    """Checked the moment a real viewer is launched (as a script that starts one, then logs,
+    does): the refused connections are tried again until it answers."""
+    port = _free_port()
+    url = f"rerun+http://127.0.0.1:{port}/proxy"
+    with pytest.raises(InvalidInputError, match="no rerun viewer answers there"):
+        check_viewer_url(url)  # nothing there yet, and no wait asked
+    server = subprocess.Popen([RERUN, "--serve-grpc", "--bind", "127.0.0.1", "--port", str(port)],
+                              stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              start_new_session=True)
+    try:
+        check_viewer_url(url, wait=30.0)
+    finally:
+        os.killpg(server.pid, signal.SIGTERM)
+        server.wait(timeout=30)
 
 
 @pytest.mark.skipif(not Path(RERUN).exists(), reason="the rerun binary is not installed")
