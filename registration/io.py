@@ -825,7 +825,7 @@ def _read_las(path: Path) -> NDArray[np.float64]:
             offsets = np.asarray(reader.header.offsets, dtype=np.float64)
             # chunk by chunk, not reader.read(), which allocates the declared count's records
             # first: a LAZ whose header and chunk table both lie stops at its first missing
-            # chunk with the memory of what it holds (10^9 points claimed by 10: 0.03 s)
+            # chunk, with the memory of what it holds (10^8 points claimed by 10: 375 MB resident, not 3.6 GB)
             for chunk in reader.chunk_iterator(_LAS_CHUNK_POINTS):
                 part = np.empty((len(chunk), 3), dtype=np.float64)
                 for c, raw in enumerate((chunk.X, chunk.Y, chunk.Z)):
