@@ -215,7 +215,8 @@ class RegistrationResult:
     ``success`` the validity test (when False, ``transformation`` is the recovery search's pose
     when it agreed more, see :class:`RecoveryConfig` and ``diagnostics["recovery"]``, else the
     last pose refused at the finest scale tried, or the translation between the scans'
-    centroids when that scale estimated none); ``information`` the 6x6 information matrix of the final inliers;
+    centroids when that scale estimated none); ``information`` the 6x6 information matrix of
+    the final inliers;
     ``timings`` seconds per stage; ``diagnostics`` what each stage found.
     """
 
@@ -347,7 +348,6 @@ class _Scale:
             self._features[name] = compute_fpfh(self.points(name), self.normals(name),
                                                 self.fcfg.fpfh_radius * self.voxel, self.fcfg.fpfh_max_nn)
         return self._features[name]
-
 
     def agreement(self, t: FloatArray, dist: float, seed: int | None) -> int:
         """Feature agreement of the pose ``t``: how many source points, moved by it, have a
