@@ -98,6 +98,17 @@ def _compatibility(src, tgt, tol):  # pragma: no cover - compiled
     return dense, indptr, indices
 
 
+def _end_points(src: FloatArray, tgt: FloatArray,
+                correspondences: Correspondences) -> tuple[FloatArray, FloatArray]:
+    """The (M, 3) source and target points of the correspondences (at least one), which must
+    index the clouds."""
+    if correspondences.source_idx.max() >= src.shape[0] or correspondences.target_idx.max() >= tgt.shape[0]:
+        msg = f"correspondences index past the clouds ({src.shape[0]} source, {tgt.shape[0]} target points)"
+        raise InvalidInputError(msg)
+    return (np.take(src, correspondences.source_idx, axis=0),  # 3x faster than fancy indexing
+            np.take(tgt, correspondences.target_idx, axis=0))
+
+
 def compatibility_graph(source_points: Any, target_points: Any, tolerance: float) -> tuple[IntArray, IntArray]:
     """The compatibility graph of correspondences ``source_points[i] <-> target_points[i]``.
 
@@ -393,15 +404,11 @@ def estimate_global_transform(
     if m < 3:
         msg = f"global registration needs at least 3 correspondences, got {m}"
         raise InvalidInputError(msg)
-    if correspondences.source_idx.max() >= src.shape[0] or correspondences.target_idx.max() >= tgt.shape[0]:
-        msg = f"correspondences index past the clouds ({src.shape[0]} source, {tgt.shape[0]} target points)"
-        raise InvalidInputError(msg)
+    cs, ct = _end_points(src, tgt, correspondences)
     if sampler not in ("auto", "compatibility", "prosac", "uniform"):
         msg = f"unknown sampler {sampler!r}; choose auto, compatibility, prosac or uniform"
         raise InvalidInputError(msg)
     rng = as_generator(seed)
-    cs = np.take(src, correspondences.source_idx, axis=0)  # 3x faster than fancy indexing
-    ct = np.take(tgt, correspondences.target_idx, axis=0)
     model = RigidTransform(edge_ratio=edge_length_ratio)
     arr = model.prepare(np.hstack([cs, ct]))
 
@@ -488,7 +495,7 @@ def pose_hypotheses(source_points: Any, target_points: Any, correspondences: Cor
     within ``min_rotation_deg`` and ``separation`` (scan units) of it, and kept when it still
     differs from all of them (at most ``8 * count`` refits). Returns ``(4x4 T_target_source,
     inliers)`` pairs; fewer than 3 correspondences, or no compatible triple among them, give an
-    empty list. Memory: 100 bytes per sample beyond the graph's, the fits in chunks."""
+    empty list. Memory: about 130 bytes per sample beyond the graph's, the fits in chunks."""
     src = validate_points(source_points, (3,), "source_points")
     tgt = validate_points(target_points, (3,), "target_points")
     m = len(correspondences)
@@ -505,29 +512,21 @@ def pose_hypotheses(source_points: Any, target_points: Any, correspondences: Cor
         raise InvalidInputError(msg)
     if m < 3:
         return []
-    if correspondences.source_idx.max() >= src.shape[0] or correspondences.target_idx.max() >= tgt.shape[0]:
-        msg = f"correspondences index past the clouds ({src.shape[0]} source, {tgt.shape[0]} target points)"
-        raise InvalidInputError(msg)
+    cs, ct = _end_points(src, tgt, correspondences)
     rng = as_generator(seed)
-    cs = np.take(src, correspondences.source_idx, axis=0)
-    ct = np.take(tgt, correspondences.target_idx, axis=0)
     tol = 2.0 * threshold
     members = graph_candidates(cs, ct, correspondences.quality, tol, graph_size, rng)
-    adjacent, indptr, indices = _graph(cs[members], ct[members], tol)
-    deg = np.diff(indptr).astype(np.float64)
-    w = np.where(deg >= 2, deg, 0.0) ** 2.0
-    if w.sum() <= 0:
+    try:  # the draws of the graph sampler, without a RANSAC around them
+        graph = CompatibilitySampler(source_points=cs, target_points=ct, tolerance=tol,
+                                     candidates=members).start(m, 3, rng)
+    except InvalidInputError:  # no correspondence is compatible with two others
         return []
-    cdf = np.cumsum(w / w.sum())
-    cdf[-1] = 1.0
     thr2 = float(threshold) ** 2
     rot = np.empty((samples, 3, 3))
     trans = np.empty((samples, 3))
     counts = np.empty(samples, dtype=np.int64)
     for a in range(0, samples, _CHUNK):  # the (chunk, 3, 3) temporaries of the fits: 40 MB a chunk
-        drawn = np.zeros((min(_CHUNK, samples - a), 3), dtype=np.int64)
-        _draw_compatible(cdf, indptr, indices, adjacent, int(rng.integers(2**31)), 8, drawn)
-        rows = members[drawn]
+        rows = graph.draw(min(_CHUNK, samples - a))
         r, t = _kabsch(cs[rows], ct[rows])
         rot[a:a + len(rows)], trans[a:a + len(rows)] = r, t
         counts[a:a + len(rows)] = _inlier_counts(r, t, cs, ct, thr2)
