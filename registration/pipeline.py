@@ -914,13 +914,13 @@ def _recover(level: _Scale, fine: _Scale, cfg: RegistrationConfig, timings: dict
     assert corr is not None
     src_d, tgt_d = level.points("source"), level.points("target")
     t0 = time.perf_counter()
-    try:
-        poses = pose_hypotheses(src_d, tgt_d, corr, cfg.global_.threshold * level.voxel, count=rc.poses,
-                                samples=rc.samples, graph_size=cfg.global_.graph_size,
-                                separation=cfg.validation.rival_separation * level.voxel,
-                                min_rotation_deg=cfg.validation.max_refine_rotation_deg, seed=cfg.seed)
-    except (NoConsensusError, InvalidInputError):
-        poses = []
+    # (it raises for bad arguments only, which the configuration's bounds rule out: not caught;
+    # a rotation limit past 180 degrees holds every turn, as 180 does)
+    poses = pose_hypotheses(src_d, tgt_d, corr, cfg.global_.threshold * level.voxel, count=rc.poses,
+                            samples=rc.samples, graph_size=cfg.global_.graph_size,
+                            separation=cfg.validation.rival_separation * level.voxel,
+                            min_rotation_deg=min(cfg.validation.max_refine_rotation_deg, 180.0),
+                            seed=cfg.seed)
     _add_time(timings, "global", t0)
     diag = dict(result.diagnostics)
     if not poses:
