@@ -20,7 +20,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from .errors import InvalidInputError, NoConsensusError, ScanregError
+from .errors import InvalidInputError, NoConsensusError, ScanregError, raise_interrupt
 
 app = typer.Typer(
     name="scanreg",
@@ -327,6 +327,13 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as exc:
         print(f"{prog}: error: {_line(exc)}", file=sys.stderr)
         return 2
+    except SystemError as exc:  # a Ctrl-C that compiled code turned into another error
+        try:
+            raise_interrupt(exc)
+        except KeyboardInterrupt:
+            print(f"{prog}: aborted", file=sys.stderr)
+            return 130
+        raise
     return int(rv) if isinstance(rv, int) else 0
 
 

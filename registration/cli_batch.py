@@ -352,7 +352,7 @@ def batch(
     dest = Path(os.path.realpath(out))  # through a symbolic link: replace what it points to
     partial, sink = _open_partial(out, dest)
     try:
-        with _signals_interrupt():
+        with _signals_interrupt() as interrupt:
             client = _client(tuple(connect), prefix, timeout) if connect else None
             bar.start()
             task = bar.add_task("starting", total=len(pairs))
@@ -360,6 +360,7 @@ def batch(
             def emit(record: dict[str, Any]) -> None:
                 # signals held: an interrupt between the write and the count lost a kept result
                 with lock, _signals_held():
+                    interrupt.check()  # the record may be the error an interrupt was turned into
                     sink.write(json.dumps(record, allow_nan=False, default=_plain) + "\n")
                     sink.flush()
                     tally.add(record)
@@ -371,6 +372,7 @@ def batch(
             else:
                 _in_process(pairs, config.model_copy(update={"global_": config.global_.model_copy(
                     update={"time_budget": 0.5 * timeout})}), workers_local, emit, bar, task)
+            interrupt.check()  # in the last pair: the run did not complete
             sink.close()
     except _Interrupted as exc:
         kept = _abandon(bar, sink, partial, tally.total)
@@ -462,6 +464,26 @@ class _Interrupted(BaseException):
         self.signum = signum
 
 
+class _Interrupt:
+    """The signal that interrupted the run, kept after its handler raised :class:`_Interrupted`.
+
+    The handler runs wherever the main thread is, and code that calls back into Python from C
+    can turn its exception into another: numba's dispatcher raises ``SystemError("... returned
+    a result with an exception set")`` with it as the cause, which a pair's ``except Exception``
+    reports as a failed pair, and the run went on to the end. So every result is checked
+    against this before it is kept: an interrupt ends the run at the latest when the pair it
+    landed in ends, and that pair's result (made under the interrupt) is not kept.
+    """
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+
+    def check(self) -> None:
+        """Raise :class:`_Interrupted` if a signal has come."""
+        if self.signum is not None:
+            raise _Interrupted(self.signum)
+
+
 @contextlib.contextmanager
 def _signals_held() -> Iterator[None]:
     """SIGINT and SIGTERM held back (delivered on leaving) in the main thread."""
@@ -477,19 +499,21 @@ def _signals_held() -> Iterator[None]:
 
 
 @contextlib.contextmanager
-def _signals_interrupt() -> Iterator[None]:
-    """SIGINT and SIGTERM raise :class:`_Interrupted` in the main thread (elsewhere signals cannot
-    be handled: nothing changes)."""
+def _signals_interrupt() -> Iterator[_Interrupt]:
+    """SIGINT and SIGTERM raise :class:`_Interrupted` in the main thread and are kept in the
+    :class:`_Interrupt` given (elsewhere signals cannot be handled: nothing changes)."""
+    interrupt = _Interrupt()
     if threading.current_thread() is not threading.main_thread():
-        yield
+        yield interrupt
         return
 
     def on_signal(signum: int, _frame: Any) -> None:
+        interrupt.signum = signum
         raise _Interrupted(signum)
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        yield
+        yield interrupt
     finally:
         for s, h in previous.items():
             signal.signal(s, h)

@@ -245,8 +245,9 @@ def test_an_interrupted_run_leaves_out_as_it_was(scans: tuple[Path, np.ndarray],
     (tmp_path / "many.csv").write_text(f"{d / 'src.npy'},{d / 'tgt.npy'}\n" * 500)
     out = tmp_path / "r.jsonl"
     out.write_text("old\n")
-    proc = subprocess.Popen([sys.executable, "-c", "from registration.cli import run; run()", "batch",
-                             str(tmp_path / "many.csv"), "--out", str(out)],
+    # -X faulthandler: SIGABRT prints where every thread is, when the run does not end
+    proc = subprocess.Popen([sys.executable, "-X", "faulthandler", "-c", "from registration.cli import run; run()",
+                             "batch", str(tmp_path / "many.csv"), "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL)
     try:
         t_end = time.monotonic() + 120
@@ -255,7 +256,11 @@ def test_an_interrupted_run_leaves_out_as_it_was(scans: tuple[Path, np.ndarray],
                 break
             time.sleep(0.05)
         proc.send_signal(sig)
-        stdout, stderr = proc.communicate(timeout=120)
+        try:
+            stdout, stderr = proc.communicate(timeout=120)
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGABRT)
+            pytest.fail(f"the run did not end within 120 s of {sig.name}; where it was:\n{proc.communicate()[1]}")
     finally:
         proc.kill()
     assert out.read_text() == "old\n"
@@ -265,6 +270,44 @@ def test_an_interrupted_run_leaves_out_as_it_was(scans: tuple[Path, np.ndarray],
     assert proc.returncode == 128 + sig, stderr
     assert stderr.strip().splitlines() == [
         f"scanreg: interrupted ({sig.name}) after {len(lines)} of 500 pairs: {out} left as it was; "
+        f"the results so far are in {partial}"]
+
+
+def test_an_interrupt_turned_into_another_error_still_ends_the_run(scans: tuple[Path, np.ndarray], tmp_path: Path,
+                                                                    monkeypatch: pytest.MonkeyPatch,
+                                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    """The handler's exception can come out of compiled code as another error: numba's
+    dispatcher raises SystemError ("returned a result with an exception set") with it as the
+    cause, which the pair reports as failed. The run went on to the end (a SIGTERM seen lost in
+    CI). It ends there now, and that pair's record, made under the interrupt, is not kept."""
+    import registration.cli_batch as cb
+
+    d, _ = scans
+    (tmp_path / "ten.csv").write_text(f"{d / 'src.npy'},{d / 'tgt.npy'}\n" * 10)
+    out = tmp_path / "r.jsonl"
+    out.write_text("old\n")
+    real, signalled = cb.align_local, []
+
+    def align(pair: BatchPair, config: Any) -> dict[str, Any]:
+        if pair.index != 2:
+            return real(pair, config)
+        try:
+            signal.raise_signal(signal.SIGTERM)  # its handler runs before this returns
+        except BaseException as exc:  # noqa: BLE001 - what numba's dispatcher does with it
+            signalled.append(type(exc).__name__)
+            err = SystemError("CPUDispatcher(<function _voxel_accumulate>) returned a result with an exception set")
+            err.__cause__ = exc
+            return cb._failed(pair, err)
+        return real(pair, config)
+
+    monkeypatch.setattr(cb, "align_local", align)
+    assert main(["batch", str(tmp_path / "ten.csv"), "--out", str(out)]) == 128 + signal.SIGTERM
+    assert signalled == ["_Interrupted"]
+    assert out.read_text() == "old\n"
+    [partial] = _partials(tmp_path)
+    assert [json.loads(line)["status"] for line in partial.read_text().splitlines()] == ["trusted", "trusted"]
+    assert capsys.readouterr().err.strip().splitlines() == [
+        f"scanreg: interrupted (SIGTERM) after 2 of 10 pairs: {out} left as it was; "
         f"the results so far are in {partial}"]
 
 

@@ -377,3 +377,27 @@ def test_a_negative_time_difference_is_formatted_in_its_unit() -> None:
     from registration.bench.report import fmt_time
 
     assert (fmt_time(-6.32e-3), fmt_time(-2e-6), fmt_time(0.5), fmt_time(1.5)) == ("-6.32 ms", "-2 µs", "500 ms", "1.5 s")
+
+
+def test_a_ctrl_c_turned_into_an_error_ends_the_bench_not_one_run() -> None:
+    """A method's error is its failed run; a Ctrl-C that numba's dispatcher turned into
+    SystemError is not an error of the method, and ends the bench."""
+    from types import SimpleNamespace
+
+    from registration.bench.runner import _attempt
+
+    case: Any = SimpleNamespace(suite="s", dataset="d", pair="p", trial=0, seed=0)
+
+    def failing() -> Any:
+        raise ValueError("the method's own error")
+
+    def interrupted() -> Any:
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as exc:
+            raise SystemError("CPUDispatcher(<function f>) returned a result with an exception set") from exc
+
+    run = _attempt("m", case, failing)
+    assert run.success is False and run.error == "ValueError: the method's own error"
+    with pytest.raises(KeyboardInterrupt):
+        _attempt("m", case, interrupted)

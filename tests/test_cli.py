@@ -268,3 +268,32 @@ def test_fetch_failure_prints_the_error_line_alone(tmp_path: Path) -> None:
     url = f"http://127.0.0.1:{_closed_port()}/m"
     out = scanreg("datasets", "fetch", "stanford", "--root", str(tmp_path), "--mirror", url, "--retries", "0")
     _one_error_line(out, f"{url}/stanford/")
+
+
+def test_a_ctrl_c_that_compiled_code_turned_into_an_error_is_aborted(align_scans: tuple[Path, np.ndarray],
+                                                                     monkeypatch: pytest.MonkeyPatch,
+                                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    """numba's dispatcher turns a KeyboardInterrupt raised in it into SystemError ("returned a
+    result with an exception set"): still "aborted" (130), one line, no traceback. Any other
+    SystemError is a bug and is raised as one."""
+    from registration import pipeline
+    from registration.cli import main
+
+    d, _ = align_scans
+
+    def interrupted(*_: object, **__: object) -> None:
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as exc:
+            raise SystemError("CPUDispatcher(<function f>) returned a result with an exception set") from exc
+
+    monkeypatch.setattr(pipeline, "register", interrupted)
+    assert main(["align", str(d / "src.npy"), str(d / "tgt.npy")]) == 130
+    assert capsys.readouterr().err.strip().splitlines() == ["scanreg: aborted"]
+
+    def bug(*_: object, **__: object) -> None:
+        raise SystemError("a bug")
+
+    monkeypatch.setattr(pipeline, "register", bug)
+    with pytest.raises(SystemError, match="a bug"):
+        main(["align", str(d / "src.npy"), str(d / "tgt.npy")])

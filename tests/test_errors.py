@@ -95,3 +95,37 @@ def test_input_is_not_modified() -> None:
     data = GOOD.copy()
     fit_plane(data, 0.05, seed=0)
     np.testing.assert_array_equal(data, GOOD)
+
+
+def _made_from(interrupt: BaseException) -> SystemError:
+    """What numba's dispatcher raises when a signal handler's exception lands in it."""
+    try:
+        try:
+            raise interrupt
+        except BaseException as exc:
+            raise SystemError("CPUDispatcher(<function f>) returned a result with an exception set") from exc
+    except SystemError as err:
+        return err
+
+
+def test_raise_interrupt_finds_a_ctrl_c_in_the_chain_and_nothing_else() -> None:
+    from registration.errors import raise_interrupt
+
+    ctrl_c = KeyboardInterrupt()
+    with pytest.raises(KeyboardInterrupt) as got:
+        raise_interrupt(_made_from(ctrl_c))
+    assert got.value is ctrl_c
+    try:  # implicitly chained (__context__), two deep
+        try:
+            raise _made_from(ctrl_c)
+        except SystemError:
+            raise ValueError("while handling it") from None  # noqa: B904 - __context__ is still set
+    except ValueError as outer:
+        assert outer.__cause__ is None
+        with pytest.raises(KeyboardInterrupt):
+            raise_interrupt(outer)
+    raise_interrupt(_made_from(ValueError("a real error")))  # not an interrupt: returns
+    raise_interrupt(SystemError("no cause"))
+    a, b = SystemError("a"), SystemError("b")
+    a.__context__, b.__context__ = b, a  # a cycle ends the walk
+    raise_interrupt(a)

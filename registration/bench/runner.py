@@ -21,7 +21,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..errors import InvalidInputError
+from ..errors import InvalidInputError, raise_interrupt
 from ..pairs import Pair
 from .engine import (
     EngineConfig,
@@ -152,6 +152,7 @@ def _attempt(method: str, case: Case, fn: Callable[[], Estimate]) -> Run:
     try:
         est = fn()
     except Exception as exc:  # noqa: BLE001 - every failure of a method is a result to report
+        raise_interrupt(exc)  # but a Ctrl-C that compiled code turned into an error ends the run
         wall = time.perf_counter() - t0
         msg = " ".join(f"{type(exc).__name__}: {exc}".split())
         log.warning("%s %s #%d: %s raised %s", case.suite, case.pair, case.trial, method, msg)
@@ -247,6 +248,7 @@ def _run_pair_suite(
         try:
             bp = loader(name)
         except Exception as exc:  # noqa: BLE001 - a pair that cannot be read is a note, not the end
+            raise_interrupt(exc)
             plan.notes.append(f"pair `{name}` not loaded: {type(exc).__name__}: {exc}")
             log.warning("pair %s not loaded: %s", name, exc)
             progress.total -= per_pair
