@@ -174,12 +174,17 @@ class RecoveryConfig(Settings):
     best estimate, not a validated one. On a 30 % crop of a 3DMatch fragment, turned floors
     gather more matches than the right pose; by agreement the right pose led in each of the
     benchmark's three displacements, 430-470 points against 344-440 for the next (the right
-    turn 1.6 m off, in two of them). ``poses=0`` turns the search off. ``global.time_budget``,
-    which bounds each run of the engine, does not bound it: its ``samples`` do."""
+    turn 1.6 m off, in two of them). ``poses=0`` turns the search off. ``time_budget`` (seconds,
+    None: no limit) bounds the search from its start: once it is spent, no more poses are
+    refined, and the best of those refined to the finest scale is what the search found (none:
+    the estimate stays). The draw of poses is not cut; ``samples`` bounds it (0.1-0.2 s per
+    20,000). The service sets the budget from a request's deadline, as it sets
+    ``global.time_budget``."""
 
     poses: int = Field(32, ge=0, le=1000)
     samples: int = Field(20_000, ge=1, le=200_000)  # compatible triples drawn: 0.1 s and 2 MB per 20,000
     refined: int = Field(6, ge=1, le=1000)
+    time_budget: float | None = Field(None, gt=0)
 
 
 class RegistrationConfig(Settings):
@@ -914,6 +919,7 @@ def _recover(level: _Scale, fine: _Scale, cfg: RegistrationConfig, timings: dict
     assert corr is not None
     src_d, tgt_d = level.points("source"), level.points("target")
     t0 = time.perf_counter()
+    t_end = math.inf if rc.time_budget is None else t0 + rc.time_budget
     # (it raises for bad arguments only, which the configuration's bounds rule out: not caught;
     # a rotation limit past 180 degrees holds every turn, as 180 does)
     poses = pose_hypotheses(src_d, tgt_d, corr, cfg.global_.threshold * level.voxel, count=rc.poses,
@@ -939,30 +945,36 @@ def _recover(level: _Scale, fine: _Scale, cfg: RegistrationConfig, timings: dict
         _add_time(timings, "validate", t0)
         return n
 
-    # ICP at the search's own scale first (a few ms each), as _refine's first step
+    # ICP at the search's own scale first (a few ms each), as _refine's first step; the poses
+    # come best supported first, so a spent time budget drops the least supported
     t0 = time.perf_counter()
     coarse: list[FloatArray] = [pose for pose, _ in poses]
     if rcfg.method != "none" and level is not fine:
         src_pc = _cloud(src_d, level.normals("source") if rcfg.method == "gicp" else None)
         tgt_pc = _cloud(tgt_d, level.normals("target") if rcfg.method != "kiss" else None)
         coarse = [_icp_step(src_pc, tgt_pc, pose, rcfg.distance * level.voxel, level.voxel, rcfg.method,
-                            rcfg.max_iterations, True, convergence=rcfg.convergence)[0] for pose in coarse]
+                            rcfg.max_iterations, True, convergence=rcfg.convergence)[0]
+                  for k, pose in enumerate(coarse) if k == 0 or time.perf_counter() < t_end]
     _add_time(timings, "refine", t0)
     ranked = sorted(range(len(coarse)), key=lambda i: -agreement(coarse[i]))[:rc.refined]
     before = agreement(np.asarray(result.transformation))
     best: tuple[int, tuple[FloatArray, float, float, int, FloatArray], dict[str, Any]] | None = None
+    done = 0
     for i in ranked:
+        if time.perf_counter() >= t_end:
+            break
         t0 = time.perf_counter()
         icp: dict[str, Any] = {}
         refined = _refine(level, fine, coarse[i], rcfg, icp, None)
         _add_time(timings, "refine", t0)
+        done += 1
         n = agreement(refined[0])
         if best is None or n > best[0]:
             best = (n, refined, icp)
-    assert best is not None
-    diag["recovery"] = {"poses": len(poses), "refined": len(ranked), "agreement": best[0],
-                        "previous_agreement": before, "replaced": best[0] > before}
-    if best[0] <= before:
+    diag["recovery"] = {"poses": len(poses), "refined": done, "agreement": None if best is None else best[0],
+                        "previous_agreement": before, "replaced": best is not None and best[0] > before,
+                        "cut_by_time_budget": len(coarse) < len(poses) or done < len(ranked)}
+    if best is None or best[0] <= before:
         return _result(result.transformation, result.fitness, result.inlier_rmse, result.num_correspondences,
                        result.num_inliers, False, result.information, {}, diag)
     t_ref, fit, rmse, _, info = best[1]

@@ -73,7 +73,8 @@ REPLY_MARGIN = 0.05
 """Seconds of a request's deadline kept for sending the answer."""
 GLOBAL_SHARE = 0.5
 """Share of the time left at dispatch that the global stage (RANSAC) may use, split over the
-configuration's scales; the rest is for features, matching and ICP."""
+configuration's scales; the rest is for features, matching and ICP. The recovery search of a
+registration that validates nowhere gets one scale's share too."""
 MIN_RUN = 0.05
 """A request with less time left than this when a worker takes it is answered ``deadline_exceeded``."""
 

@@ -86,11 +86,16 @@ class WorkerMaps:
 
 
 def _with_budget(cfg: Any, budget: float | None) -> Any:
+    """``cfg`` with each run of the global stage, and the recovery search, limited to ``budget``
+    seconds (a smaller limit of its own stays)."""
     if budget is None:
         return cfg
-    own = cfg.global_.time_budget
-    b = budget if own is None else min(own, budget)
-    return cfg.model_copy(update={"global_": cfg.global_.model_copy(update={"time_budget": b})})
+    update: dict[str, Any] = {}
+    for name in ("global_", "recovery"):
+        section = getattr(cfg, name)
+        own = section.time_budget
+        update[name] = section.model_copy(update={"time_budget": budget if own is None else min(own, budget)})
+    return cfg.model_copy(update=update)
 
 
 def _non_finite(res: Any) -> str | None:

@@ -365,6 +365,32 @@ def test_a_registration_that_validates_nowhere_keeps_a_right_estimate() -> None:
     assert coarse.timings["features"] > coarse.timings["validate"], coarse.timings
 
 
+def test_the_recovery_search_stops_refining_when_its_time_budget_is_spent() -> None:
+    """A time budget spent before the first refinement: the search refines no pose to the finest
+    scale (one coarse ICP, the best supported pose's, always runs), says it was cut short, and the
+    estimate so far stays; with time enough it refines as many as it is told."""
+    source, target, _ = _scene_pair(2)
+    strict = {"validation": {"min_fitness": 1.0}}
+    full = register(source, target, RegistrationConfig(**strict))
+    cut = register(source, target, RegistrationConfig(**strict, recovery={"time_budget": 1e-9}))
+    rec, rec_full = cut.diagnostics["recovery"], full.diagnostics["recovery"]
+    assert rec["refined"] == 0 and rec["cut_by_time_budget"] and not rec["replaced"] and rec["agreement"] is None, rec
+    assert rec_full["refined"] == min(6, rec_full["poses"]) and not rec_full["cut_by_time_budget"], rec_full
+    assert rec["poses"] == rec_full["poses"] >= 2  # the same poses drawn: the budget bounds what follows
+    assert not cut.success and "recovery search" not in cut.diagnostics["failure"]
+    assert cut.timings["refine"] < full.timings["refine"], (cut.timings, full.timings)
+
+
+def test_the_service_bounds_the_global_stage_and_the_recovery_search() -> None:
+    """The worker limits both to the budget the service derives from a request's deadline; a
+    smaller limit of the request's own configuration stays."""
+    from service.worker import _with_budget
+
+    cfg = _with_budget(RegistrationConfig(recovery={"time_budget": 0.2}), 0.5)
+    assert (cfg.global_.time_budget, cfg.recovery.time_budget) == (0.5, 0.2)
+    assert _with_budget(cfg, None) is cfg
+
+
 def test_prepared_target_gives_the_same_result() -> None:
     """A target prepared once (a map) and reused: the result of registering to the raw target
     at the same voxel size, with none of the target's work in the timings."""
