@@ -426,15 +426,27 @@ def _open_partial(out: Path, dest: Path) -> tuple[Path, IO[str]]:
         try:
             mode = dest.stat().st_mode & 0o7777
         except OSError:
-            umask = os.umask(0)
-            os.umask(umask)
-            mode = 0o666 & ~umask
+            mode = 0o666 & ~_umask()
         os.fchmod(fd, mode)
         return Path(name), os.fdopen(fd, "w", encoding="utf-8")
     except BaseException:
         os.close(fd)
         Path(name).unlink(missing_ok=True)
         raise
+
+
+def _umask() -> int:
+    """The process's umask, from /proc where Linux (4.7 on) shows it: reading it with
+    ``os.umask`` sets it for a moment, for every thread of the process."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    umask = os.umask(0o077)  # (the moment's umask the strictest: a file made meanwhile is private)
+    os.umask(umask)
+    return umask
 
 
 def _wipe(bar: Any) -> None:

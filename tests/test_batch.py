@@ -336,3 +336,26 @@ def test_an_interrupted_batch_stops_retrying_busy_pairs(tmp_path: Path) -> None:
     t0 = time.monotonic()
     record = align_remote(Busy(), pair, None, 120.0, stop)
     assert time.monotonic() - t0 < 5.0 and record["status"] == "failed" and Busy.calls >= 1, record
+
+
+def test_the_umask_is_read_without_being_changed(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """A new results file gets the mode a file opened for writing would (0o666 less the umask),
+    and the umask is read from /proc/self/status: setting it to read it changes it, for a
+    moment, for every thread of the process."""
+    import registration.cli_batch as cb
+
+    if not Path("/proc/self/status").is_file():
+        pytest.skip("no /proc/self/status here: the umask is read by setting it")
+    old = os.umask(0o027)
+    try:
+        def refused(_: int) -> int:
+            raise AssertionError("os.umask called")
+
+        monkeypatch.setattr(cb.os, "umask", refused)
+        assert cb._umask() == 0o027
+        partial, sink = cb._open_partial(tmp_path / "r.jsonl", tmp_path / "r.jsonl")
+        sink.close()
+        assert partial.stat().st_mode & 0o777 == 0o640
+    finally:
+        monkeypatch.undo()
+        os.umask(old)
