@@ -93,7 +93,10 @@ def test_a_worker_that_dies_is_answered_internal_and_restarted(client: Registrat
 
     src, tgt, t_true = synthetic_pair()
     restarts = client.health()["worker_restarts"]
-    pending = client.session.get(f"{PREFIX}/align", payload=encode_align_request(src, tgt), timeout=30.0)
+    # 20 cm voxels keep the worker busy for seconds: the default settings can finish within the
+    # 0.2 s below on a quiet machine, and the kill then came after the answer (seen once)
+    pending = client.session.get(f"{PREFIX}/align", timeout=30.0,
+                                 payload=encode_align_request(src, tgt, config=RegistrationConfig(voxel_size=0.2)))
     assert wait_for(lambda: service.health()["in_flight"] == 1, 5.0)
     time.sleep(0.2)  # handed to the worker (the registration takes longer)
     os.kill(service._slots[0].pid, signal.SIGKILL)
