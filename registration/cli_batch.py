@@ -351,20 +351,22 @@ def batch(
     lock = threading.Lock()
     dest = Path(os.path.realpath(out))  # through a symbolic link: replace what it points to
     partial, sink = _open_partial(out, dest)
+    interrupt = _Interrupt()
     try:
-        with _signals_interrupt() as interrupt:
+        with _signals_interrupt(interrupt):
             client = _client(tuple(connect), prefix, timeout) if connect else None
             bar.start()
             task = bar.add_task("starting", total=len(pairs))
 
             def emit(record: dict[str, Any]) -> None:
-                # signals held: an interrupt between the write and the count lost a kept result
-                with lock, _signals_held():
+                with lock:
                     interrupt.check()  # the record may be the error an interrupt was turned into
-                    sink.write(json.dumps(record, allow_nan=False, default=_plain) + "\n")
-                    sink.flush()
-                    tally.add(record)
-                    bar.update(task, advance=1, description=tally.line())
+                    with interrupt.held():  # written and counted, or neither
+                        sink.write(json.dumps(record, allow_nan=False, default=_plain) + "\n")
+                        sink.flush()
+                        tally.add(record)
+                        bar.update(task, advance=1, description=tally.line())
+                    interrupt.check()
 
             if client is not None:
                 with client:
@@ -372,24 +374,22 @@ def batch(
             else:
                 _in_process(pairs, config.model_copy(update={"global_": config.global_.model_copy(
                     update={"time_budget": 0.5 * timeout})}), workers_local, emit, bar, task)
-            interrupt.check()  # in the last pair: the run did not complete
+            interrupt.check()  # one turned into an error after the last record (a pool's or client's close)
             sink.close()
-    except _Interrupted as exc:
+    except BaseException as exc:
+        # an interrupt, or an error one was turned into (in the kernels' warm-up, say)
+        signum = exc.signum if isinstance(exc, _Interrupted) else interrupt.signum
         kept = _abandon(bar, sink, partial, tally.total)
-        name = signal.Signals(exc.signum).name
-        where = f"the results so far are in {partial}" if kept else "no pair had finished"
-        typer.echo(f"scanreg: interrupted ({name}) after {tally.total} of {len(pairs)} pairs: "
-                   f"{out} left as it was; {where}", err=True)
-        raise typer.Exit(128 + exc.signum) from None
-    except (OSError, ScanregError) as exc:
-        kept = _abandon(bar, sink, partial, tally.total)
-        if not kept:
+        if signum is not None:
+            name = signal.Signals(signum).name
+            where = f"the results so far are in {partial}" if kept else "no pair had finished"
+            typer.echo(f"scanreg: interrupted ({name}) after {tally.total} of {len(pairs)} pairs: "
+                       f"{out} left as it was; {where}", err=True)
+            raise typer.Exit(128 + signum) from None
+        if not kept or not isinstance(exc, (OSError, ScanregError)):
             raise
         msg = f"{' '.join(str(exc).split())}; {out} left as it was, the results so far are in {partial}"
         raise (OSError(msg) if isinstance(exc, OSError) else ScanregError(msg)) from None
-    except BaseException:
-        _abandon(bar, sink, partial, tally.total)
-        raise
     try:
         os.replace(partial, dest)
     except OSError as exc:
@@ -477,18 +477,37 @@ class _Interrupted(BaseException):
 
 
 class _Interrupt:
-    """The signal that interrupted the run, kept after its handler raised :class:`_Interrupted`.
+    """SIGINT or SIGTERM while the pairs run: its handler (:meth:`on_signal`) raises
+    :class:`_Interrupted`, and keeps the signal.
 
-    The handler runs wherever the main thread is, and code that calls back into Python from C
-    can turn its exception into another: numba's dispatcher raises ``SystemError("... returned
-    a result with an exception set")`` with it as the cause, which a pair's ``except Exception``
-    reports as a failed pair, and the run went on to the end. So every result is checked
-    against this before it is kept: an interrupt ends the run at the latest when the pair it
-    landed in ends, and that pair's result (made under the interrupt) is not kept.
+    The handler runs in the main thread wherever it is, and code that calls back into Python
+    from C can turn its exception into another: numba's dispatcher raises ``SystemError("...
+    returned a result with an exception set")`` with it as the cause, which a pair's ``except
+    Exception`` reported as a failed pair, and the run went on to the end. So every record is
+    checked against the signal kept before it is written: an interrupt ends the run at the
+    latest when the pair it landed in ends, and that pair's record (made under the interrupt)
+    is not kept. While :meth:`held`, the handler only keeps the signal: a record is written and
+    counted, or neither. (Blocking the signals in the main thread would not do: delivered to
+    another thread, the handler still runs in the main one at its next instruction.)
     """
 
     def __init__(self) -> None:
         self.signum: int | None = None
+        self._held = 0
+
+    def on_signal(self, signum: int, _frame: Any) -> None:
+        self.signum = signum
+        if not self._held:
+            raise _Interrupted(signum)
+
+    @contextlib.contextmanager
+    def held(self) -> Iterator[None]:
+        """No :class:`_Interrupted` raised inside (:meth:`check` after it raises it)."""
+        self._held += 1
+        try:
+            yield
+        finally:
+            self._held -= 1
 
     def check(self) -> None:
         """Raise :class:`_Interrupted` if a signal has come."""
@@ -497,35 +516,15 @@ class _Interrupt:
 
 
 @contextlib.contextmanager
-def _signals_held() -> Iterator[None]:
-    """SIGINT and SIGTERM held back (delivered on leaving) in the main thread."""
+def _signals_interrupt(interrupt: _Interrupt) -> Iterator[None]:
+    """SIGINT and SIGTERM handled by ``interrupt`` in the main thread (elsewhere signals cannot
+    be handled: nothing changes)."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    held = {signal.SIGINT, signal.SIGTERM}
-    previous = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    previous = {s: signal.signal(s, interrupt.on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
-
-
-@contextlib.contextmanager
-def _signals_interrupt() -> Iterator[_Interrupt]:
-    """SIGINT and SIGTERM raise :class:`_Interrupted` in the main thread and are kept in the
-    :class:`_Interrupt` given (elsewhere signals cannot be handled: nothing changes)."""
-    interrupt = _Interrupt()
-    if threading.current_thread() is not threading.main_thread():
-        yield interrupt
-        return
-
-    def on_signal(signum: int, _frame: Any) -> None:
-        interrupt.signum = signum
-        raise _Interrupted(signum)
-
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield interrupt
     finally:
         for s, h in previous.items():
             signal.signal(s, h)

@@ -174,17 +174,19 @@ class RecoveryConfig(Settings):
     best estimate, not a validated one. On a 30 % crop of a 3DMatch fragment, turned floors
     gather more matches than the right pose; by agreement the right pose led in each of the
     benchmark's three displacements, 430-470 points against 344-440 for the next (the right
-    turn 1.6 m off, in two of them). ``poses=0`` turns the search off. ``time_budget`` (seconds,
-    None: no limit) bounds the search from its start: once it is spent, no more poses are
-    refined, and the best of those refined to the finest scale is what the search found (none:
-    the estimate stays). The draw of poses is not cut; ``samples`` bounds it (0.1-0.2 s per
-    20,000). The service sets the budget from a request's deadline, as it sets
-    ``global.time_budget``."""
+    turn 1.6 m off, in two of them). ``poses=0`` turns the search off.
+
+    ``deadline`` (seconds after the registration started; None: none) stops the search: past
+    it, the search does not start, and no more poses get ICP (the best supported come first);
+    the best of those refined to the finest scale is what it found (none: the estimate stays).
+    A refinement started runs to its end (tens to hundreds of ms), and the draw of poses is
+    not cut: ``samples`` bounds it (0.1-0.2 s per 20,000). The service sets it from a
+    request's deadline."""
 
     poses: int = Field(32, ge=0, le=1000)
     samples: int = Field(20_000, ge=1, le=200_000)  # compatible triples drawn: 0.1 s and 2 MB per 20,000
     refined: int = Field(6, ge=1, le=1000)
-    time_budget: float | None = Field(None, gt=0)
+    deadline: float | None = Field(None, gt=0)
 
 
 class RegistrationConfig(Settings):
@@ -616,7 +618,7 @@ def register(source: Any, target: Any, config: RegistrationConfig | None = None,
     if not result.success and cfg.recovery.poses > 0:
         tried = [scales[s] for s in sorted(scales, reverse=True) if scales[s].correspondences is not None]
         if tried:
-            result = _recover(tried[0], fine, cfg, timings, result)
+            result = _recover(tried[0], fine, cfg, timings, result, t_all)
     diag.update(result.diagnostics)
     timings["total"] = time.perf_counter() - t_all
     return finish(_result(result.transformation, result.fitness, result.inlier_rmse,
@@ -908,9 +910,10 @@ def _hypothesis(level: _Scale, fine: _Scale, cfg: RegistrationConfig, timings: d
 
 
 def _recover(level: _Scale, fine: _Scale, cfg: RegistrationConfig, timings: dict[str, float],
-             result: RegistrationResult) -> RegistrationResult:
+             result: RegistrationResult, t_start: float) -> RegistrationResult:
     """``result``, or the best pose by feature agreement of :class:`RecoveryConfig`'s search on
-    ``level``'s correspondences; unvalidated either way (``success`` False)."""
+    ``level``'s correspondences; unvalidated either way (``success`` False). ``t_start``: when
+    the registration started (``time.perf_counter``), for the search's deadline."""
     from .global_registration import pose_hypotheses
     from .refine import _cloud, _icp_step
 
@@ -918,8 +921,17 @@ def _recover(level: _Scale, fine: _Scale, cfg: RegistrationConfig, timings: dict
     corr = level.correspondences
     assert corr is not None
     src_d, tgt_d = level.points("source"), level.points("target")
+    t_end = math.inf if rc.deadline is None else t_start + rc.deadline
+    diag = dict(result.diagnostics)
+
+    def unchanged(**why: Any) -> RegistrationResult:
+        diag["recovery"] = {"replaced": False, **why}
+        return _result(result.transformation, result.fitness, result.inlier_rmse, result.num_correspondences,
+                       result.num_inliers, False, result.information, {}, diag)
+
     t0 = time.perf_counter()
-    t_end = math.inf if rc.time_budget is None else t0 + rc.time_budget
+    if t0 >= t_end:
+        return unchanged(poses=0, refined=0, cut_by_deadline=True)
     # (it raises for bad arguments only, which the configuration's bounds rule out: not caught;
     # a rotation limit past 180 degrees holds every turn, as 180 does)
     poses = pose_hypotheses(src_d, tgt_d, corr, cfg.global_.threshold * level.voxel, count=rc.poses,
@@ -928,11 +940,8 @@ def _recover(level: _Scale, fine: _Scale, cfg: RegistrationConfig, timings: dict
                             min_rotation_deg=min(cfg.validation.max_refine_rotation_deg, 180.0),
                             seed=cfg.seed)
     _add_time(timings, "global", t0)
-    diag = dict(result.diagnostics)
-    if not poses:
-        diag["recovery"] = {"poses": 0, "replaced": False}
-        return _result(result.transformation, result.fitness, result.inlier_rmse, result.num_correspondences,
-                       result.num_inliers, False, result.information, {}, diag)
+    if not poses or time.perf_counter() >= t_end:
+        return unchanged(poses=len(poses), refined=0, cut_by_deadline=bool(poses))
     t0 = time.perf_counter()  # (the finest scale's features exist unless scales leaves 1.0 out)
     for name in ("source", "target"):
         fine.features(name)
@@ -946,7 +955,7 @@ def _recover(level: _Scale, fine: _Scale, cfg: RegistrationConfig, timings: dict
         return n
 
     # ICP at the search's own scale first (a few ms each), as _refine's first step; the poses
-    # come best supported first, so a spent time budget drops the least supported
+    # come best supported first, so the deadline drops the least supported
     t0 = time.perf_counter()
     coarse: list[FloatArray] = [pose for pose, _ in poses]
     if rcfg.method != "none" and level is not fine:
@@ -954,7 +963,7 @@ def _recover(level: _Scale, fine: _Scale, cfg: RegistrationConfig, timings: dict
         tgt_pc = _cloud(tgt_d, level.normals("target") if rcfg.method != "kiss" else None)
         coarse = [_icp_step(src_pc, tgt_pc, pose, rcfg.distance * level.voxel, level.voxel, rcfg.method,
                             rcfg.max_iterations, True, convergence=rcfg.convergence)[0]
-                  for k, pose in enumerate(coarse) if k == 0 or time.perf_counter() < t_end]
+                  for pose in coarse if time.perf_counter() < t_end]
     _add_time(timings, "refine", t0)
     ranked = sorted(range(len(coarse)), key=lambda i: -agreement(coarse[i]))[:rc.refined]
     before = agreement(np.asarray(result.transformation))
@@ -971,12 +980,12 @@ def _recover(level: _Scale, fine: _Scale, cfg: RegistrationConfig, timings: dict
         n = agreement(refined[0])
         if best is None or n > best[0]:
             best = (n, refined, icp)
-    diag["recovery"] = {"poses": len(poses), "refined": done, "agreement": None if best is None else best[0],
-                        "previous_agreement": before, "replaced": best is not None and best[0] > before,
-                        "cut_by_time_budget": len(coarse) < len(poses) or done < len(ranked)}
+    cut = len(coarse) < len(poses) or done < len(ranked)
     if best is None or best[0] <= before:
-        return _result(result.transformation, result.fitness, result.inlier_rmse, result.num_correspondences,
-                       result.num_inliers, False, result.information, {}, diag)
+        return unchanged(poses=len(poses), refined=done, agreement=None if best is None else best[0],
+                         previous_agreement=before, cut_by_deadline=cut)
+    diag["recovery"] = {"poses": len(poses), "refined": done, "agreement": best[0],
+                        "previous_agreement": before, "replaced": True, "cut_by_deadline": cut}
     t_ref, fit, rmse, _, info = best[1]
     n_inl = int(_agreeing(src_d, tgt_d, corr, t_ref, rcfg.distance * level.voxel).sum())
     # the checks and the rival in diag are the replaced estimate's; its scale and ICP are this one's

@@ -73,8 +73,11 @@ REPLY_MARGIN = 0.05
 """Seconds of a request's deadline kept for sending the answer."""
 GLOBAL_SHARE = 0.5
 """Share of the time left at dispatch that the global stage (RANSAC) may use, split over the
-configuration's scales; the rest is for features, matching and ICP. The recovery search of a
-registration that validates nowhere gets one scale's share too."""
+configuration's scales; the rest is for features, matching and ICP."""
+RECOVERY_SHARE = 0.8
+"""Share of the time left at dispatch after which the recovery search of a registration that
+validated nowhere (``RecoveryConfig.deadline``) refines no more poses; the rest is for the
+refinement under way and the answer."""
 MIN_RUN = 0.05
 """A request with less time left than this when a worker takes it is answered ``deadline_exceeded``."""
 
@@ -799,9 +802,10 @@ class RegistrationService:
         req = job.request
         assert isinstance(req, AlignRequest)
         cfg = req.config
-        budget = max(0.01, (remaining - REPLY_MARGIN) * GLOBAL_SHARE / len(set(cfg.scales)))
+        left = remaining - REPLY_MARGIN
+        budget = max(0.01, left * GLOBAL_SHARE / len(set(cfg.scales)))
         msg.update(op="align", source=req.source, target=req.target, config=cfg, init=req.init,
-                   time_budget=budget, map=None, install=None)
+                   time_budget=budget, recovery_deadline=max(0.01, left * RECOVERY_SHARE), map=None, install=None)
         if req.target_map is not None:
             entry = self.maps.get(req.target_map)
             if entry is None:

@@ -9,7 +9,7 @@ to forget; each answer reports the maps the worker holds, so the service's pictu
 worker's cache is exact. Messages are plain dicts (``op`` names the request):
 
 - ``{"op": "align", "source", "target" | None, "map": (id, version) | None, "install",
-  "forget", "config", "init", "time_budget"}`` -> ``{"ok": True, "result": {...}}``; with
+  "forget", "config", "init", "time_budget", "recovery_deadline"}`` -> ``{"ok": True, "result": {...}}``; with
   ``"shared"`` (a :mod:`service.handover` block), ``source`` and ``target`` are None in the
   message and read from the block (the answer says ``shared_kept`` when a view of it outlived
   the request, ``shared_gone`` when it could not be mapped)
@@ -85,17 +85,18 @@ class WorkerMaps:
         self._maps.pop(key, None)
 
 
-def _with_budget(cfg: Any, budget: float | None) -> Any:
-    """``cfg`` with each run of the global stage, and the recovery search, limited to ``budget``
-    seconds (a smaller limit of its own stays)."""
-    if budget is None:
-        return cfg
+def _with_limits(cfg: Any, budget: float | None, recovery_deadline: float | None) -> Any:
+    """``cfg`` with each run of the global stage limited to ``budget`` seconds and the recovery
+    search stopped ``recovery_deadline`` seconds after the registration starts (a smaller limit
+    of its own stays; None: its own)."""
     update: dict[str, Any] = {}
-    for name in ("global_", "recovery"):
+    for name, key, limit in (("global_", "time_budget", budget), ("recovery", "deadline", recovery_deadline)):
+        if limit is None:
+            continue
         section = getattr(cfg, name)
-        own = section.time_budget
-        update[name] = section.model_copy(update={"time_budget": budget if own is None else min(own, budget)})
-    return cfg.model_copy(update=update)
+        own = getattr(section, key)
+        update[name] = section.model_copy(update={key: limit if own is None else min(own, limit)})
+    return cfg.model_copy(update=update) if update else cfg
 
 
 def _non_finite(res: Any) -> str | None:
@@ -159,7 +160,7 @@ def _align(maps: WorkerMaps, msg: dict[str, Any]) -> dict[str, Any]:
 
     from .prepared import preparation_key, prepare_target, register_prepared
 
-    cfg = _with_budget(msg["config"], msg.get("time_budget"))
+    cfg = _with_limits(msg["config"], msg.get("time_budget"), msg.get("recovery_deadline"))
     if msg.get("map") is None:
         res = register(msg["source"], msg["target"], cfg, init=msg.get("init"))
         return _answer(res)

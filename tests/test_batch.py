@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -309,6 +310,65 @@ def test_an_interrupt_turned_into_another_error_still_ends_the_run(scans: tuple[
     assert capsys.readouterr().err.strip().splitlines() == [
         f"scanreg: interrupted (SIGTERM) after 2 of 10 pairs: {out} left as it was; "
         f"the results so far are in {partial}"]
+
+
+def _swallowed_signal() -> None:
+    """A SIGTERM whose exception is lost, as numba's dispatcher loses it (SystemError)."""
+    try:
+        signal.raise_signal(signal.SIGTERM)
+    except BaseException as exc:  # noqa: BLE001 - what numba's dispatcher does with it
+        raise SystemError("CPUDispatcher(<function f>) returned a result with an exception set") from exc
+
+
+@pytest.mark.parametrize("where", ["warm-up", "after the last record", "between the write and the count"])
+def test_an_interrupt_anywhere_ends_the_run_with_its_line(scans: tuple[Path, np.ndarray], tmp_path: Path,
+                                                          monkeypatch: pytest.MonkeyPatch,
+                                                          capsys: pytest.CaptureFixture[str], where: str) -> None:
+    """An interrupt turned into an error in the kernels' warm-up (a traceback before), one lost
+    after the last record (the run completed), and one that comes while a record is written and
+    counted (it was raised there: the record written, not counted, and the partial file, which
+    held it, deleted as empty): each ends the run with the one line, and what is written is
+    what is counted."""
+    import registration.cli_batch as cb
+
+    d, _ = scans
+    (tmp_path / "four.csv").write_text(f"{d / 'src.npy'},{d / 'tgt.npy'}\n" * 4)
+    out = tmp_path / "r.jsonl"
+    if where == "warm-up":
+        monkeypatch.setattr(cb, "_warm_worker", _swallowed_signal)
+        done = 0
+    elif where == "after the last record":
+        real_in_process = cb._in_process
+
+        def in_process(*args: Any) -> None:
+            real_in_process(*args)
+            with contextlib.suppress(SystemError):
+                _swallowed_signal()
+
+        monkeypatch.setattr(cb, "_in_process", in_process)
+        done = 4
+    else:
+        real_add = cb._Tally.add
+
+        def add(self: Any, record: dict[str, Any]) -> None:
+            if self.total == 1:
+                os.kill(os.getpid(), signal.SIGTERM)  # to the process: any thread may take it
+                time.sleep(0.3)
+            real_add(self, record)
+
+        monkeypatch.setattr(cb._Tally, "add", add)
+        done = 2
+    assert main(["batch", str(tmp_path / "four.csv"), "--out", str(out)]) == 128 + signal.SIGTERM
+    assert not out.exists()
+    err = capsys.readouterr().err.strip().splitlines()
+    if done == 0:
+        assert not _partials(tmp_path)
+        assert err == [f"scanreg: interrupted (SIGTERM) after 0 of 4 pairs: {out} left as it was; no pair had finished"]
+        return
+    [partial] = _partials(tmp_path)
+    assert len(partial.read_text().splitlines()) == done
+    assert err == [f"scanreg: interrupted (SIGTERM) after {done} of 4 pairs: {out} left as it was; "
+                   f"the results so far are in {partial}"]
 
 
 def test_an_interrupted_batch_stops_retrying_busy_pairs(tmp_path: Path) -> None:

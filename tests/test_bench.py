@@ -401,3 +401,13 @@ def test_a_ctrl_c_turned_into_an_error_ends_the_bench_not_one_run() -> None:
     assert run.success is False and run.error == "ValueError: the method's own error"
     with pytest.raises(KeyboardInterrupt):
         _attempt("m", case, interrupted)
+    # the correspondences the methods share, whose error each method that needs them raises again
+    from registration.bench.methods import CaseContext
+
+    ctx = CaseContext.__new__(CaseContext)
+    try:
+        interrupted()
+    except SystemError as exc:
+        ctx._shared = exc
+    with pytest.raises(KeyboardInterrupt):
+        _attempt("m", case, ctx.correspondences)

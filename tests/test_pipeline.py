@@ -8,6 +8,7 @@ import subprocess
 import zlib
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -365,30 +366,89 @@ def test_a_registration_that_validates_nowhere_keeps_a_right_estimate() -> None:
     assert coarse.timings["features"] > coarse.timings["validate"], coarse.timings
 
 
-def test_the_recovery_search_stops_refining_when_its_time_budget_is_spent() -> None:
-    """A time budget spent before the first refinement: the search refines no pose to the finest
-    scale (one coarse ICP, the best supported pose's, always runs), says it was cut short, and the
-    estimate so far stays; with time enough it refines as many as it is told."""
+@pytest.mark.parametrize("passed", ["before the search", "after the draw", "after two refinements", "never"])
+def test_the_recovery_search_stops_at_its_deadline(monkeypatch: pytest.MonkeyPatch, passed: str) -> None:
+    """``recovery.deadline`` (seconds after the registration started): past it the search does
+    not start, or gets no more poses ICP, and the best refined so far is what it found (none:
+    the estimate stays). The clock is moved past it at each of those points; a deadline never
+    reached changes nothing."""
+    import time as real_time
+    from types import SimpleNamespace
+
+    from registration import global_registration, pipeline
+
     source, target, _ = _scene_pair(2)
     strict = {"validation": {"min_fitness": 1.0}}
     full = register(source, target, RegistrationConfig(**strict))
-    cut = register(source, target, RegistrationConfig(**strict, recovery={"time_budget": 1e-9}))
-    rec, rec_full = cut.diagnostics["recovery"], full.diagnostics["recovery"]
-    assert rec["refined"] == 0 and rec["cut_by_time_budget"] and not rec["replaced"] and rec["agreement"] is None, rec
-    assert rec_full["refined"] == min(6, rec_full["poses"]) and not rec_full["cut_by_time_budget"], rec_full
-    assert rec["poses"] == rec_full["poses"] >= 2  # the same poses drawn: the budget bounds what follows
-    assert not cut.success and "recovery search" not in cut.diagnostics["failure"]
-    assert cut.timings["refine"] < full.timings["refine"], (cut.timings, full.timings)
+    late = [0.0]
+    monkeypatch.setattr(pipeline, "time", SimpleNamespace(perf_counter=lambda: real_time.perf_counter() + late[0]))
+    draw, refine, in_search = global_registration.pose_hypotheses, pipeline._refine, []
+
+    def drawn(*args: Any, **kwargs: Any) -> Any:
+        if passed == "before the search":
+            raise AssertionError("the search started past its deadline")
+        in_search.append(0)
+        poses = draw(*args, **kwargs)
+        late[0] = 1e6 if passed == "after the draw" else 0.0
+        return poses
+
+    def refined(*args: Any, **kwargs: Any) -> Any:
+        out = refine(*args, **kwargs)
+        if in_search:
+            in_search.append(1)
+            if passed == "after two refinements" and len(in_search) == 3:
+                late[0] = 1e6
+        return out
+
+    monkeypatch.setattr(global_registration, "pose_hypotheses", drawn)
+    monkeypatch.setattr(pipeline, "_refine", refined)
+    if passed == "before the search":
+        def attempt_then_late(*args: Any) -> Any:
+            out = attempt(*args)
+            late[0] = 1e6
+            return out
+
+        attempt = pipeline._attempt
+        monkeypatch.setattr(pipeline, "_attempt", attempt_then_late)
+    res = register(source, target, RegistrationConfig(**strict, recovery={"deadline": 1e5}))
+    rec, rec_full = res.diagnostics["recovery"], full.diagnostics["recovery"]
+    assert not rec_full["cut_by_deadline"] and rec_full["refined"] == min(6, rec_full["poses"]) >= 2, rec_full
+    if passed == "never":
+        assert rec == rec_full
+        # (threaded ICP sums differ from run to run in the last bits: 1e-15 here)
+        assert np.allclose(np.asarray(res.transformation), np.asarray(full.transformation), rtol=0.0, atol=1e-9)
+        return
+    assert rec["cut_by_deadline"] and not res.success, rec
+    if passed == "after two refinements":
+        assert rec["poses"] == rec_full["poses"] and rec["refined"] == 2, rec
+        return
+    assert rec["refined"] == 0 and not rec["replaced"], rec
+    assert rec["poses"] == (0 if passed == "before the search" else rec_full["poses"]), rec
+    assert "recovery search" not in res.diagnostics["failure"]
 
 
 def test_the_service_bounds_the_global_stage_and_the_recovery_search() -> None:
-    """The worker limits both to the budget the service derives from a request's deadline; a
-    smaller limit of the request's own configuration stays."""
-    from service.worker import _with_budget
+    """The worker limits each run of the global stage to the budget the service derives from a
+    request's deadline, and the recovery search to the deadline itself (in seconds from the
+    registration's start); a smaller limit of the request's own configuration stays."""
+    from service.worker import _with_limits
 
-    cfg = _with_budget(RegistrationConfig(recovery={"time_budget": 0.2}), 0.5)
-    assert (cfg.global_.time_budget, cfg.recovery.time_budget) == (0.5, 0.2)
-    assert _with_budget(cfg, None) is cfg
+    cfg = _with_limits(RegistrationConfig(recovery={"deadline": 0.2}), 0.5, 1.5)
+    assert (cfg.global_.time_budget, cfg.recovery.deadline) == (0.5, 0.2)
+    cfg = _with_limits(RegistrationConfig(global_={"time_budget": 0.1}), 0.5, 1.5)
+    assert (cfg.global_.time_budget, cfg.recovery.deadline) == (0.1, 1.5)
+    assert _with_limits(cfg, None, None) is cfg
+    # through a worker's message: a registration that validates nowhere, its search past its deadline
+    from service.worker import WorkerMaps, handle
+
+    source, target, _ = _scene_pair(2)
+    msg = {"op": "align", "source": source, "target": target, "config": RegistrationConfig(validation={
+        "min_fitness": 1.0}), "init": None, "time_budget": None, "recovery_deadline": 1e-6, "map": None,
+        "install": None, "forget": []}
+    answer = handle(WorkerMaps(2), msg)
+    assert answer["ok"] and not answer["result"]["success"], answer
+    assert answer["result"]["diagnostics"]["recovery"] == {"replaced": False, "poses": 0, "refined": 0,
+                                                           "cut_by_deadline": True}
 
 
 def test_prepared_target_gives_the_same_result() -> None:

@@ -168,7 +168,7 @@ class CaseContext:
         if isinstance(self._shared, BaseException):
             why = f"{type(self._shared).__name__}: {self._shared}"
             msg = f"scanreg's stage functions gave no correspondences: {why}"
-            raise RuntimeError(msg)
+            raise RuntimeError(msg) from self._shared  # (a Ctrl-C turned into it is found through the cause)
         return self._shared
 
     def kiss(self) -> Estimate:
