@@ -181,13 +181,15 @@ def test_frames_faster_than_processing_are_dropped_and_counted(service: Any,
     runner = service.odometry
     pub_session = session(connect=(service.endpoint,), mode="client")
     try:
-        pub = pub_session.declare_publisher(SCAN_KEY)
+        import zenoh
+
+        # back to back, none lost on the way: 5 ms apart, a quiet machine processed 8 of 12
+        pub = pub_session.declare_publisher(SCAN_KEY, congestion_control=zenoh.CongestionControl.BLOCK)
         time.sleep(0.3)
         before = dict(runner.counts)
         burst = [msgs[-1]] * 12  # the same scan again and again: the map stays consistent
         for m in burst:
             pub.put(m)
-            time.sleep(0.005)
         n = len(burst)
         assert wait_for(lambda: runner.counts["received"] - before["received"] == n, 10.0)
         assert wait_for(lambda: (runner.counts["processed"] + runner.counts["dropped"]
