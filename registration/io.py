@@ -828,8 +828,11 @@ def _read_las(path: Path) -> NDArray[np.float64]:
             # chunk, with the memory of what it holds (10^8 points claimed by 10: 375 MB resident, not 3.6 GB)
             for chunk in reader.chunk_iterator(_LAS_CHUNK_POINTS):
                 part = np.empty((len(chunk), 3), dtype=np.float64)
-                for c, raw in enumerate((chunk.X, chunk.Y, chunk.Z)):
-                    part[:, c] = np.asarray(raw, dtype=np.float64) * scales[c] + offsets[c]
+                # a header's scale or offset near the float64 limit overflows to inf, as a file's
+                # own inf reads: the caller drops non-finite points, no warning on the way
+                with np.errstate(over="ignore", invalid="ignore"):
+                    for c, raw in enumerate((chunk.X, chunk.Y, chunk.Z)):
+                        part[:, c] = np.asarray(raw, dtype=np.float64) * scales[c] + offsets[c]
                 parts.append(part)
     except InvalidInputError:
         raise

@@ -579,6 +579,24 @@ def test_las_scaled_coordinates(tmp_path: Path) -> None:
     np.testing.assert_allclose(got, pts, atol=0.005 + 1e-9)  # quantised to the z scale 0.01 at worst
 
 
+def test_las_scale_overflowing_float64_reads_as_inf_without_a_warning(tmp_path: Path) -> None:
+    """A header's x scale of 1e308 times the records' integers overflows float64: inf, as a
+    file's own inf reads (preprocessing drops it), and no RuntimeWarning from the library."""
+    import struct
+    import warnings
+
+    pts = np.random.default_rng(5).uniform(10, 100, size=(50, 3))
+    expected = _write_las(tmp_path / "a.las", pts)
+    raw = bytearray((tmp_path / "a.las").read_bytes())
+    raw[131:139] = struct.pack("<d", 1e308)  # LAS 1.2: the x scale factor
+    (tmp_path / "big.las").write_bytes(bytes(raw))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        got = read_points(tmp_path / "big.las")
+    assert np.isinf(got[:, 0]).all()
+    np.testing.assert_array_equal(got[:, 1:], expected[:, 1:])
+
+
 @pytest.mark.parametrize(("cut", "pattern"), [
     (34 * 10, r"header declares 300 points, file holds 290 \(9860 bytes of point records at 34 bytes each"),
     (5, r"header declares 300 points, file holds 299 "),
