@@ -261,7 +261,8 @@ def test_an_interrupted_run_leaves_out_as_it_was(scans: tuple[Path, np.ndarray],
             stdout, stderr = proc.communicate(timeout=120)
         except subprocess.TimeoutExpired:
             proc.send_signal(signal.SIGABRT)
-            pytest.fail(f"the run did not end within 120 s of {sig.name}; where it was:\n{proc.communicate()[1]}")
+            where = proc.communicate(timeout=30)[1]
+            pytest.fail(f"the run did not end within 120 s of {sig.name}; where it was:\n{where}")
     finally:
         proc.kill()
     assert out.read_text() == "old\n"
