@@ -805,7 +805,8 @@ class RegistrationService:
         left = remaining - REPLY_MARGIN
         budget = max(0.01, left * GLOBAL_SHARE / len(set(cfg.scales)))
         msg.update(op="align", source=req.source, target=req.target, config=cfg, init=req.init,
-                   time_budget=budget, recovery_deadline=max(0.01, left * RECOVERY_SHARE), map=None, install=None)
+                   time_budget=budget, recovery_deadline=max(0.01, left * RECOVERY_SHARE),
+                   map=None, install=None)
         if req.target_map is not None:
             entry = self.maps.get(req.target_map)
             if entry is None:
