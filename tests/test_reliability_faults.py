@@ -83,12 +83,15 @@ def test_worker_killed_mid_request_the_other_goes_on(service: Any, client: Regis
                                                      capsys: pytest.CaptureFixture[str]) -> None:
     restarts = service.health()["worker_restarts"]
     deadline = 20.0
+    # 20 cm voxels: a few seconds each (the default settings took 0.45 s for both here, and the
+    # kill 0.3 s after they were handed out came 0.05-0.1 s before the answer)
+    slow = RegistrationConfig(voxel_size=0.2)
     payloads = {rid: encode_align_request(pair.source, pair.target, request_id=rid, deadline_ms=deadline * 1000,
-                                          dtype="<f4") for rid in ("kill-a", "kill-b")}
+                                          dtype="<f4", config=slow) for rid in ("kill-a", "kill-b")}
     t0 = time.monotonic()
     pending = {rid: client.session.get(f"{PREFIX}/align", payload=p, timeout=deadline + 5) for rid, p in payloads.items()}
     assert wait_for(lambda: service.health()["in_flight"] == 2, 10.0)
-    time.sleep(0.3)  # both handed to their workers (a KITTI pair takes over a second)
+    time.sleep(0.3)  # both handed to their workers
     victim = next(s for s in service._slots if s.job is not None and s.job.request.request_id == "kill-a")
     other = next(s for s in service._slots if s is not victim)
     os.kill(victim.pid, signal.SIGKILL)
