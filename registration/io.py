@@ -25,6 +25,7 @@ back as the same values in float64; ascii values are parsed directly to float64.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import os
@@ -32,6 +33,7 @@ import struct
 import threading
 import tokenize
 import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -76,7 +78,22 @@ _NPY_HEADERS = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.form
                 (3, 0): np.lib.format.read_array_header_2_0}
 
 
-_NPY_WARNINGS = threading.Lock()  # held while a .npy header is parsed with its warnings off
+_NPY_WARNINGS = threading.Lock()  # held while numpy reads a .npy file with its header's warnings off
+
+
+@contextlib.contextmanager
+def _npy_quiet() -> Iterator[None]:
+    """numpy's warnings about a .npy header off, one reader at a time (the filters are global).
+
+    ast's "invalid escape sequence" (DeprecationWarning, from 3.12 SyntaxWarning) for a header
+    holding "1if" is kept from the caller, and so is numpy's UserWarning that a header written
+    by Python 2 (``(4L, 3L)``) "required additional header parsing": it reads the same."""
+    with _NPY_WARNINGS, warnings.catch_warnings():
+        warnings.simplefilter("ignore", SyntaxWarning)
+        warnings.simplefilter("ignore", DeprecationWarning)
+        warnings.filterwarnings("ignore", "Reading `.npy` or `.npz` file required additional header parsing",
+                                UserWarning)
+        yield
 
 
 def _read_npy(path: Path) -> NDArray[np.float64]:
@@ -104,11 +121,7 @@ def _read_npy(path: Path) -> NDArray[np.float64]:
                f"{at + slash}, which no numeric array's header does)")
         raise InvalidInputError(msg)
     try:  # the header first: np.load allocates what it declares before reading the data
-        # (ast's other warnings, "invalid decimal literal" for a header holding "1if", are kept
-        # from the caller; the filters are global, so one reader at a time changes them)
-        with path.open("rb") as fh, _NPY_WARNINGS, warnings.catch_warnings():
-            warnings.simplefilter("ignore", SyntaxWarning)
-            warnings.simplefilter("ignore", DeprecationWarning)
+        with path.open("rb") as fh, _npy_quiet():
             version = np.lib.format.read_magic(fh)
             if version not in _NPY_HEADERS:
                 raise ValueError(f"format version {version[0]}.{version[1]} is not 1.0, 2.0 or 3.0")
@@ -131,7 +144,8 @@ def _read_npy(path: Path) -> NDArray[np.float64]:
                f"the file holds {avail} bytes of data")
         raise InvalidInputError(msg)
     try:
-        arr = np.load(path, allow_pickle=False)
+        with _npy_quiet():  # (it parses the header again)
+            arr = np.load(path, allow_pickle=False)
     except (ValueError, OSError, EOFError) as exc:
         msg = f"{path}: not a readable .npy array ({exc})"
         raise InvalidInputError(msg) from None

@@ -906,3 +906,19 @@ def test_real_downsampled_fragment_is_a_subset_of_the_full_one(shared_data: Path
     ref = read_points(shared_data / "3dmatch_redkitchen_geotransformer_demo" / "ref.npy")
     as_rows = np.dtype((np.void, 24))
     assert np.isin(ref.view(as_rows).ravel(), full.view(as_rows).ravel()).all()
+
+
+def test_npy_header_written_by_python_2_reads_without_a_warning(tmp_path: Path) -> None:
+    """A header with Python 2's long integers, ``(4L,3L)``: numpy reads it after parsing it
+    again, and warns that the file should be saved again; scanreg reads it, without the warning
+    (seen from a mutated header in the property tests)."""
+    import warnings
+
+    np.save(tmp_path / "a.npy", np.arange(12.0).reshape(4, 3))
+    raw = (tmp_path / "a.npy").read_bytes()
+    assert b"(4, 3)," in raw
+    (tmp_path / "py2.npy").write_bytes(raw.replace(b"(4, 3),", b"(4L,3L)"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        got = read_points(tmp_path / "py2.npy")
+    np.testing.assert_array_equal(got, np.arange(12.0).reshape(4, 3))
