@@ -131,13 +131,17 @@ def test_client_that_disappears_mid_request_leaves_nothing_behind(service: Any, 
     before = service.stats.snapshot()
     threads = threading.active_count()
     gone = 6
+    base = before.get("requests.align", 0)
     with caplog.at_level(logging.INFO, logger="service"):
         for k in range(gone // 2):
             sess = session(connect=(service.endpoint,), mode="client")
             for j in range(2):  # one running, one queued behind it (or both running)
                 sess.get(f"{PREFIX}/align", timeout=30.0, payload=encode_align_request(
                     pair.source, pair.target, request_id=f"gone-{k}-{j}", dtype="<f4", deadline_ms=25_000))
-            assert wait_for(lambda: service.health()["in_flight"] >= 1, 10.0)
+            # both received (closed once the first was in flight, a fresh clone's session dropped
+            # the second on the way: 5 of 6 arrived)
+            assert wait_for(lambda: service.stats.snapshot().get("requests.align", 0) - base >= 2 * (k + 1)
+                            and service.health()["in_flight"] >= 1, 10.0)
             sess.close()  # the client goes away before its answers
         assert wait_for(lambda: service.health()["in_flight"] == 0 and service.health()["queue_depth"] == 0, 60.0)
     after = service.stats.snapshot()
