@@ -37,7 +37,7 @@ from service.worker import WorkerMaps, handle
 
 from .conftest import rotation_error_deg
 from .test_reliability_load import Served, end_serve, load_pair, report, start_serve, wait_ready
-from .test_service_support import endpoint, free_port, pending_replies, running_service, session, wait_for
+from .test_service_support import endpoint, free_port, pending_replies, running_service, session, wait_for, wait_idle
 
 PREFIX = "faulttest"
 SMALL = {"voxel_size": 1.0}  # with a pair's eighth: about 0.3 s a request
@@ -88,6 +88,7 @@ def test_worker_killed_mid_request_the_other_goes_on(service: Any, client: Regis
     slow = RegistrationConfig(voxel_size=0.2)
     payloads = {rid: encode_align_request(pair.source, pair.target, request_id=rid, deadline_ms=deadline * 1000,
                                           dtype="<f4", config=slow) for rid in ("kill-a", "kill-b")}
+    assert wait_idle(service.health)  # the last test's requests do not pass for these two
     t0 = time.monotonic()
     pending = {rid: client.session.get(f"{PREFIX}/align", payload=p, timeout=deadline + 5) for rid, p in payloads.items()}
     assert wait_for(lambda: service.health()["in_flight"] == 2, 10.0)
@@ -454,6 +455,7 @@ def test_sigterm_answers_running_and_queued_refuses_new_then_exits(routed: tuple
         payloads = [encode_align_request(pair.source, pair.target, request_id=f"term-{k}", dtype="<f4",
                                          deadline_ms=40_000) for k in range(2)]
         with served.client() as c:
+            assert wait_idle(c.health)  # an earlier test's request does not pass for this one
             running = sess.get(f"{served.prefix}/align", payload=payloads[0], timeout=45.0)
             assert wait_for(lambda: c.health()["in_flight"] == 1, 10.0)
             queued = sess.get(f"{served.prefix}/align", payload=payloads[1], timeout=45.0)

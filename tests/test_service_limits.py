@@ -19,7 +19,7 @@ from service.errors import DeadlineExceededError, NoServiceError, ShuttingDownEr
 from service.protocol import HEADER_SIZE, Limits, decode_error, encode_align_request, encode_map_put
 
 from .conftest import assert_pose_close
-from .test_service_support import pending_replies, replies, running_service, synthetic_pair, wait_for
+from .test_service_support import pending_replies, replies, running_service, synthetic_pair, wait_for, wait_idle
 
 PREFIX = "limtest"
 
@@ -55,6 +55,9 @@ def test_busy_when_the_queue_is_full(client: RegistrationClient) -> None:
 
 def test_deadline_passes_in_the_queue(client: RegistrationClient, service: Any) -> None:
     src, tgt, _ = synthetic_pair()
+    # the last test's request must be gone first, or it passes for the slow one below (a CI run's
+    # did: the next request, sent on the instance's key, reached the worker before the slow one)
+    assert wait_idle(service.health)
     # 20 cm voxels keep the worker busy for seconds (2.7 s here), well past the second request's
     # deadline on a faster machine too (the default settings took 0.45 s on CI: a race)
     slow = client.session.get(f"{PREFIX}/align", timeout=30.0,
@@ -93,6 +96,7 @@ def test_a_worker_that_dies_is_answered_internal_and_restarted(client: Registrat
 
     src, tgt, t_true = synthetic_pair()
     restarts = client.health()["worker_restarts"]
+    assert wait_idle(service.health)  # the last test's request does not pass for this one
     # 20 cm voxels keep the worker busy for seconds: the default settings can finish within the
     # 0.2 s below on a quiet machine, and the kill then came after the answer (seen once)
     pending = client.session.get(f"{PREFIX}/align", timeout=30.0,

@@ -178,3 +178,11 @@ def wait_for(pred: Any, timeout: float, interval: float = 0.05) -> bool:
             return True
         time.sleep(interval)
     return bool(pred())
+
+
+def wait_idle(health: Any, timeout: float = 10.0) -> bool:
+    """Wait until ``health()`` shows no request queued or in flight. A slot counts a request in
+    flight until just after its reply is sent, so a test that waits for ``in_flight == 1`` after
+    sending its own must first wait for this: else the last test's request can pass for it (a CI
+    run's did, and the request sent next went to the worker before it)."""
+    return wait_for(lambda: (h := health())["in_flight"] == 0 and h["queue_depth"] == 0, timeout)
