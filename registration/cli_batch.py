@@ -303,8 +303,9 @@ class _Tally:
 
 def _run_all(pairs: list[BatchPair], submit: Callable[[BatchPair], cf.Future[dict[str, Any]]],
              emit: Callable[[dict[str, Any]], None]) -> None:
-    futures = [submit(p) for p in pairs]
+    futures: list[cf.Future[dict[str, Any]]] = []
     try:
+        futures.extend(submit(p) for p in pairs)
         for fut in cf.as_completed(futures):
             emit(fut.result())
     except BaseException:
@@ -373,7 +374,7 @@ def batch(
                     _through_service(pairs, client, config, timeout, emit, bar, task)
             else:
                 _in_process(pairs, config.model_copy(update={"global_": config.global_.model_copy(
-                    update={"time_budget": 0.5 * timeout})}), workers_local, emit, bar, task)
+                    update={"time_budget": 0.5 * timeout})}), workers_local, emit, bar, task, interrupt)
             interrupt.check()  # one turned into an error after the last record (a pool's or client's close)
             sink.close()
     except BaseException as exc:
@@ -530,6 +531,25 @@ def _signals_interrupt(interrupt: _Interrupt) -> Iterator[None]:
             signal.signal(s, h)
 
 
+@contextlib.contextmanager
+def _deaf_children(interrupt: _Interrupt) -> Iterator[None]:
+    """SIGINT and SIGTERM blocked in this thread while worker processes start inside: they start
+    with them blocked (the mask goes through fork and exec) and never get them. A Ctrl-C from a
+    terminal reaches every process of the group, and the run is the parent's to end: a worker it
+    reached printed tracebacks (in its start-up imports, its warm-up, or waiting for work), and
+    a worker it killed broke the pool. The parent's own signal is not lost: another thread takes
+    it, or it waits here until the mask is restored. Meanwhile the handler only keeps it (a
+    signal just after the block would otherwise skip the restore), and it is raised after."""
+    blocked = {signal.SIGINT, signal.SIGTERM}
+    with interrupt.held():
+        previous = signal.pthread_sigmask(signal.SIG_BLOCK, blocked)
+        try:
+            yield
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+    interrupt.check()
+
+
 def _plain(value: Any) -> Any:
     """JSON for the numpy scalars and arrays a diagnostics dict may hold."""
     import numpy as np
@@ -542,7 +562,7 @@ def _plain(value: Any) -> Any:
 
 
 def _in_process(pairs: list[BatchPair], config: Any, workers: int, emit: Callable[[dict[str, Any]], None],
-                bar: Any, task: Any) -> None:
+                bar: Any, task: Any, interrupt: _Interrupt) -> None:
     if workers == 1:
         bar.update(task, description="loading the engine's kernels")
         _warm_worker()
@@ -552,8 +572,22 @@ def _in_process(pairs: list[BatchPair], config: Any, workers: int, emit: Callabl
     import multiprocessing as mp
 
     bar.update(task, description=f"starting {workers} processes")
+    others = set(mp.active_children())
     with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_warm_worker) as pool:
-        _run_all(pairs, lambda p: pool.submit(align_local, p, config), emit)
+        futures: list[cf.Future[dict[str, Any]]] = []
+        try:
+            with _deaf_children(interrupt):  # the processes start in the first submits
+                futures.extend(pool.submit(align_local, p, config) for p in pairs)
+            for fut in cf.as_completed(futures):
+                emit(fut.result())
+        except BaseException:
+            # the run ends here, and the pairs the workers are on would not be kept: they go at
+            # once, not when those pairs (and the ones queued for them) end. The futures are not
+            # cancelled: Python 3.11's pool, when its workers die, sets an exception on each
+            # one pending and fails on a cancelled one (InvalidStateError, a traceback printed)
+            for proc in set(mp.active_children()) - others:
+                proc.kill()
+            raise
 
 
 def _client(connect: tuple[str, ...], prefix: str, timeout: float) -> Any:

@@ -23,7 +23,7 @@ from registration.io import write_points
 from registration.poses import write_pose
 
 from .conftest import assert_pose_close
-from .test_service_support import running_service, synthetic_pair
+from .test_service_support import running_service, synthetic_pair, wait_for
 
 ALIGN_FIELDS = {"transformation", "success", "fitness", "inlier_rmse", "num_inliers", "num_correspondences",
                 "timings"}
@@ -273,6 +273,68 @@ def test_an_interrupted_run_leaves_out_as_it_was(scans: tuple[Path, np.ndarray],
     assert stderr.strip().splitlines() == [
         f"scanreg: interrupted ({sig.name}) after {len(lines)} of 500 pairs: {out} left as it was; "
         f"the results so far are in {partial}"]
+
+
+def _group(pgid: int) -> dict[int, str]:
+    """The processes of process group ``pgid``: their command lines by pid."""
+    found = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        with contextlib.suppress(OSError, ValueError, IndexError):
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            if int(fields[2]) == pgid and fields[0] != "Z":
+                cmdline = (stat.parent / "cmdline").read_bytes()
+                found[int(stat.parent.name)] = cmdline.replace(b"\0", b" ").decode()
+    return found
+
+
+@pytest.mark.parametrize(("sig", "when"), [(signal.SIGINT, "starting"), (signal.SIGINT, "running"),
+                                           (signal.SIGTERM, "running")])
+def test_a_signal_to_the_whole_group_with_workers_local(scans: tuple[Path, np.ndarray], tmp_path: Path,
+                                                        sig: signal.Signals, when: str) -> None:
+    """A Ctrl-C from a terminal reaches the worker processes too (and ``kill -- -PGID`` does):
+    the parent ends the run alone, with its one line. Before, workers it reached as they started
+    printed KeyboardInterrupt tracebacks (their start-up imports, their warm-up), and the pool
+    they broke could print one of its own."""
+    d, _ = scans
+    (tmp_path / "many.csv").write_text(f"{d / 'src.npy'},{d / 'tgt.npy'}\n" * 200)
+    out = tmp_path / "r.jsonl"
+    out.write_text("old\n")
+    argv = [sys.executable, "-X", "faulthandler", "-c", "from registration.cli import run; run()",
+            "batch", str(tmp_path / "many.csv"), "--out", str(out), "--workers-local", "2"]
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            stdin=subprocess.DEVNULL, start_new_session=True)
+    try:
+        t_end = time.monotonic() + 120
+        while time.monotonic() < t_end and proc.poll() is None:
+            if when == "starting":  # both workers exist: they are importing, or warming up
+                if sum("spawn_main" in cmd for cmd in _group(proc.pid).values()) == 2:
+                    break
+            elif any(p.stat().st_size for p in _partials(tmp_path)):  # a pair has finished
+                break
+            time.sleep(0.02)
+        assert proc.poll() is None, proc.communicate()
+        os.killpg(proc.pid, sig)
+        try:
+            stdout, stderr = proc.communicate(timeout=120)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGABRT)
+            where = proc.communicate(timeout=30)[1]
+            pytest.fail(f"the run did not end within 120 s of {sig.name} to its group; where it was:\n"
+                        f"{where}")
+        # the workers go with the run (killed: the pairs they were on would not be kept)
+        assert wait_for(lambda: not _group(proc.pid), 10.0), _group(proc.pid)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert out.read_text() == "old\n"
+    partials = _partials(tmp_path)
+    records = [json.loads(line) for p in partials for line in p.read_text().splitlines()]
+    assert all(r["status"] == "trusted" for r in records) and len(partials) == (1 if records else 0)
+    assert when == "running" or not records
+    where = f"the results so far are in {partials[0]}" if records else "no pair had finished"
+    assert stderr.strip().splitlines() == [
+        f"scanreg: interrupted ({sig.name}) after {len(records)} of 200 pairs: {out} left as it was; {where}"]
+    assert proc.returncode == 128 + sig
 
 
 def test_an_interrupt_turned_into_another_error_still_ends_the_run(scans: tuple[Path, np.ndarray], tmp_path: Path,

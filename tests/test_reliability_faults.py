@@ -37,7 +37,8 @@ from service.worker import WorkerMaps, handle
 
 from .conftest import rotation_error_deg
 from .test_reliability_load import Served, end_serve, load_pair, report, start_serve, wait_ready
-from .test_service_support import endpoint, free_port, pending_replies, running_service, session, wait_for, wait_idle
+from .test_service_support import (endpoint, free_port, pending_replies, running_service, session, wait_for,
+                                    wait_idle)
 
 PREFIX = "faulttest"
 SMALL = {"voxel_size": 1.0}  # with a pair's eighth: about 0.3 s a request

@@ -19,7 +19,8 @@ from service.errors import DeadlineExceededError, NoServiceError, ShuttingDownEr
 from service.protocol import HEADER_SIZE, Limits, decode_error, encode_align_request, encode_map_put
 
 from .conftest import assert_pose_close
-from .test_service_support import pending_replies, replies, running_service, synthetic_pair, wait_for, wait_idle
+from .test_service_support import (pending_replies, replies, running_service, synthetic_pair, wait_for,
+                                    wait_idle)
 
 PREFIX = "limtest"
 
