@@ -37,11 +37,15 @@ from service.worker import WorkerMaps, handle
 
 from .conftest import rotation_error_deg
 from .test_reliability_load import Served, end_serve, load_pair, report, start_serve, wait_ready
-from .test_service_support import (endpoint, free_port, pending_replies, running_service, session, wait_for,
-                                    wait_idle)
+from .test_service_support import (endpoint, free_port, pending_replies, running_service, session, stopped,
+                                    wait_for, wait_idle, wait_working, worker_pids)
 
 PREFIX = "faulttest"
 SMALL = {"voxel_size": 1.0}  # with a pair's eighth: about 0.3 s a request
+SLOW = RegistrationConfig(voxel_size=0.2)
+"""For a request that must still run while a test takes a step or two (the kill of a worker at
+work, say): a KITTI pair in 0.4 s here, against 0.15-0.45 s at the default settings. What must
+last longer holds the worker (``stopped``)."""
 
 
 @pytest.fixture(scope="module")
@@ -84,18 +88,18 @@ def test_worker_killed_mid_request_the_other_goes_on(service: Any, client: Regis
                                                      capsys: pytest.CaptureFixture[str]) -> None:
     restarts = service.health()["worker_restarts"]
     deadline = 20.0
-    # 20 cm voxels: a few seconds each (the default settings took 0.45 s for both here, and the
-    # kill 0.3 s after they were handed out came 0.05-0.1 s before the answer)
-    slow = RegistrationConfig(voxel_size=0.2)
+    # SLOW: the default settings took 0.45 s for both here, and the kill 0.3 s after they were
+    # handed out came 0.05-0.1 s before the answer
+    slow = SLOW
     payloads = {rid: encode_align_request(pair.source, pair.target, request_id=rid, deadline_ms=deadline * 1000,
                                           dtype="<f4", config=slow) for rid in ("kill-a", "kill-b")}
     assert wait_idle(service.health)  # the last test's requests do not pass for these two
     t0 = time.monotonic()
     pending = {rid: client.session.get(f"{PREFIX}/align", payload=p, timeout=deadline + 5) for rid, p in payloads.items()}
     assert wait_for(lambda: service.health()["in_flight"] == 2, 10.0)
-    time.sleep(0.3)  # both handed to their workers
     victim = next(s for s in service._slots if s.job is not None and s.job.request.request_id == "kill-a")
     other = next(s for s in service._slots if s is not victim)
+    assert wait_working(victim.pid) and wait_working(other.pid)  # both handed to their workers
     os.kill(victim.pid, signal.SIGKILL)
     answers = {rid: pending_replies(h) for rid, h in pending.items()}
     answered_in = time.monotonic() - t0
@@ -148,11 +152,17 @@ def test_client_that_disappears_mid_request_leaves_nothing_behind(service: Any, 
         assert wait_for(lambda: service.health()["in_flight"] == 0 and service.health()["queue_depth"] == 0, 60.0)
     after = service.stats.snapshot()
     assert after.get("requests.align", 0) - before.get("requests.align", 0) == gone
-    delta = {k: after[k] - before.get(k, 0) for k in after}
-    # the client fixture polls health meanwhile (each poll one request and one ok reply)
-    replied = delta.get("replies.ok", 0) - delta.get("requests.health", 0) + sum(
-        v for k, v in delta.items() if k.startswith("errors."))
-    assert replied == gone, delta  # each answered once, into the void
+
+    def replied() -> tuple[int, dict[str, int]]:
+        after = service.stats.snapshot()
+        delta = {k: after[k] - before.get(k, 0) for k in after}
+        # the client fixture polls health meanwhile (each poll one request and one ok reply,
+        # counted one after the other: a snapshot between the two is off by one, so it is read
+        # again until they agree)
+        return delta.get("replies.ok", 0) - delta.get("requests.health", 0) + sum(
+            v for k, v in delta.items() if k.startswith("errors.")), delta
+
+    assert wait_for(lambda: replied()[0] == gone, 5.0), replied()  # each answered once, into the void
     assert not service._pending and all(s.job is None for s in service._slots)
     assert threading.active_count() == threads
     assert not [r for r in caplog.records if r.levelno >= logging.ERROR], caplog.text
@@ -457,15 +467,18 @@ def test_sigterm_answers_running_and_queued_refuses_new_then_exits(routed: tuple
                                          deadline_ms=40_000) for k in range(2)]
         with served.client() as c:
             assert wait_idle(c.health)  # an earlier test's request does not pass for this one
-            running = sess.get(f"{served.prefix}/align", payload=payloads[0], timeout=45.0)
-            assert wait_for(lambda: c.health()["in_flight"] == 1, 10.0)
-            queued = sess.get(f"{served.prefix}/align", payload=payloads[1], timeout=45.0)
-            assert wait_for(lambda: c.health()["queue_depth"] == 1, 10.0)
-            t0 = time.monotonic()
-            served.proc.send_signal(signal.SIGTERM)
-            assert wait_for(lambda: c.health()["state"] == "draining", 10.0)
-            with pytest.raises(ShuttingDownError, match="the service is stopping"):
-                c.register(pair.source[::8], pair.target[::8], config=SMALL, timeout=10.0)
+            # the worker held: one request runs and one waits while the test goes on (each was to
+            # take long enough, but KITTI at the default settings takes 0.15-0.45 s)
+            with stopped(*worker_pids(workers)):
+                running = sess.get(f"{served.prefix}/align", payload=payloads[0], timeout=45.0)
+                assert wait_for(lambda: c.health()["in_flight"] == 1, 10.0)
+                queued = sess.get(f"{served.prefix}/align", payload=payloads[1], timeout=45.0)
+                assert wait_for(lambda: c.health()["queue_depth"] == 1, 10.0)
+                t0 = time.monotonic()
+                served.proc.send_signal(signal.SIGTERM)
+                assert wait_for(lambda: c.health()["state"] == "draining", 10.0)
+                with pytest.raises(ShuttingDownError, match="the service is stopping"):
+                    c.register(pair.source[::8], pair.target[::8], config=SMALL, timeout=10.0)
         first, second = pending_replies(running), pending_replies(queued)
         assert len(first) == 1 and first[0][0] and len(second) == 1 and second[0][0]
         assert_pose(json.loads(first[0][1]), pair)
@@ -490,7 +503,7 @@ def test_service_killed_outright_leaves_no_worker_behind(spare: dict[str, Any], 
         workers = list(served.workers)
         with served.client() as c:
             pending = c.session.get(f"{served.prefix}/align", timeout=5.0, payload=encode_align_request(
-                pair.source, pair.target, dtype="<f4", deadline_ms=15_000))
+                pair.source, pair.target, dtype="<f4", deadline_ms=15_000, config=SLOW))
             assert wait_for(lambda: c.health()["in_flight"] == 1, 10.0)
             t0 = time.monotonic()
             served.proc.kill()  # SIGKILL: no drain, no clean-up of its own

@@ -29,14 +29,13 @@ from typing import Any
 import numpy as np
 import pytest
 
-from registration import RegistrationConfig
 from registration.pairs import Pair
 from service.client import RegistrationClient
 from service.errors import ServiceError
 from service.protocol import decode_error, encode_align_request
 
 from .conftest import SHARED_DATA, rotation_error_deg
-from .test_service_support import endpoint, free_port, session, wait_for
+from .test_service_support import endpoint, free_port, session, stopped, wait_for, worker_pids
 
 ROOT = Path(__file__).resolve().parents[1]
 SOAK = os.environ.get("SCANREG_SOAK") == "1"
@@ -392,11 +391,10 @@ def test_load_soak(services: dict[int, Served], pair: Pair, workers: int, capsys
 
 def test_overload_is_answered_busy_and_the_queue_stays_bounded(services: dict[int, Served], pair: Pair,
                                                                capsys: pytest.CaptureFixture[str]) -> None:
-    """16 queries at once on 2 workers and a queue of 8: the first 2 run (long deadlines, and
-    seconds of work), the next 8 wait (a deadline of 1.5 s, which passes in the queue:
-    ``deadline_exceeded``; on a machine that registers KITTI at 10 cm voxels in under 1.5 s
-    some may run), the last 6 find the queue full and are answered ``busy`` at once. Every
-    query is answered once."""
+    """16 queries at once on 2 workers and a queue of 8: the first 2 run (long deadlines; the
+    workers held until the others are answered), the next 8 wait (a deadline of 1.5 s, which
+    passes in the queue: ``deadline_exceeded``), the last 6 find the queue full and are answered
+    ``busy`` at once. Every query is answered once."""
     served = services[2]
     running, capacity = 2, 2 + QUEUE_SIZE
     flood = capacity + 6
@@ -421,23 +419,23 @@ def test_overload_is_answered_busy_and_the_queue_stays_bounded(services: dict[in
             first = first or time.monotonic() - sent_at
         got[k] = (answers, first)
 
-    # the first two keep their workers busy for seconds (10 cm voxels: 2.8 s here, against 0.3 s
-    # by default): the last six must find the queue full, and did not once in a fresh clone's run,
-    # where a worker took a queued request before they arrived
-    slow = RegistrationConfig(voxel_size=0.1)
+    # the workers held while the others are answered: the first two keep them busy on a machine
+    # of any speed (they were to take long: 10 cm voxels, 1 s here, and a fresh clone's run once
+    # had a worker take a queued request before the last six arrived, at the default settings)
     payloads = [encode_align_request(pair.source, pair.target, request_id=f"flood-{k}", dtype="<f4",
-                                     deadline_ms=60_000 if k < running else 1_500,
-                                     config=slow if k < running else None) for k in range(flood)]
+                                     deadline_ms=60_000 if k < running else 1_500) for k in range(flood)]
     watcher = threading.Thread(target=watch)
     collectors = []
     try:
         watcher.start()
         t0 = time.monotonic()
-        for k, p in enumerate(payloads):
-            th = threading.Thread(target=collect, args=(k, sess.get(f"{served.prefix}/align", payload=p, timeout=90.0),
-                                                        time.monotonic()))
-            th.start()
-            collectors.append(th)
+        with stopped(*worker_pids(served.workers)):
+            for k, p in enumerate(payloads):
+                th = threading.Thread(target=collect, args=(k, sess.get(f"{served.prefix}/align", payload=p,
+                                                                        timeout=90.0), time.monotonic()))
+                th.start()
+                collectors.append(th)
+            assert wait_for(lambda: all(k in got for k in range(running, flood)), 30.0), sorted(got)
         for th in collectors:
             th.join(120.0)
         total = time.monotonic() - t0
@@ -448,11 +446,13 @@ def test_overload_is_answered_busy_and_the_queue_stays_bounded(services: dict[in
     assert sorted(got) == list(range(flood)) and all(len(a) == 1 for a, _ in got.values()), got  # exactly once
     codes = [got[k][0][0] for k in range(flood)]
     assert codes[:running] == ["ok"] * running, codes
-    assert set(codes[running:capacity]) <= {"deadline_exceeded", "ok"}, codes
+    assert codes[running:capacity] == ["deadline_exceeded"] * (capacity - running), codes
     assert codes[capacity:] == ["busy"] * (flood - capacity), codes
     busy_latency = [got[k][1] for k in range(capacity, flood)]
     expired_latency = [got[k][1] for k in range(running, capacity) if codes[k] == "deadline_exceeded"]
-    assert max(busy_latency) < 1.0  # at once, not when the queue drains
+    # at once (0.53 s here, behind the other requests' decoding), not when the queue drains:
+    # before the queued ones' deadline of 1.5 s passes
+    assert max(busy_latency) < 1.5, busy_latency
     assert all(1.3 < s < 3.0 for s in expired_latency), expired_latency  # at the deadline, while the client waits
     assert depth and max(depth) <= QUEUE_SIZE
     report(capsys, f"overload: {flood} concurrent KITTI queries on 2 workers + queue {QUEUE_SIZE}: "

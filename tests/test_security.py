@@ -48,7 +48,7 @@ from service.server import SESSION_DEFAULTS
 from service.worker import WorkerMaps, handle
 
 from .test_reliability_load import Served, children, end_serve, inet_sockets, load_pair, report, start_serve, wait_ready
-from .test_service_support import free_port, session
+from .test_service_support import free_port, session, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 SERVICE_DIR = ROOT / "service"
@@ -177,19 +177,27 @@ def test_listening_beyond_loopback_without_client_authentication_is_warned(caplo
     assert "reachable beyond this machine without TLS or user/password authentication" in caplog.text
 
 
+_ADMIN_KEY = r"@/[0-9a-f]+/(?:peer|router)/(subscriber|queryable|publisher|token|querier)/(.+)"
+
+
 def _admin_declarations(served: Served) -> dict[str, list[str]]:
     """The keys the service's zenoh runtime declares, by kind, from its admin space."""
     out: dict[str, list[str]] = {}
     sess = session(connect=(served.endpoint,), mode="client")
     try:
-        time.sleep(0.3)
-        for r in sess.get("@/**", timeout=5.0):
-            if r.ok is None:
-                continue
-            m = re.fullmatch(r"@/[0-9a-f]+/(?:peer|router)/(subscriber|queryable|publisher|token|querier)/(.+)",
-                             str(r.ok.key_expr))
-            if m:
-                out.setdefault(m.group(1), []).append(m.group(2))
+        # asked again until it has answered with the service's queryables and token: a query
+        # just after the session opens can come back empty or short (a fixed 0.3 s pause stood
+        # for this)
+        t_end = time.monotonic() + 10.0
+        while not (out.get("queryable") and out.get("token")) and time.monotonic() < t_end:
+            out = {}
+            for r in sess.get("@/**", timeout=5.0):
+                if r.ok is None:
+                    continue
+                m = re.fullmatch(_ADMIN_KEY, str(r.ok.key_expr))
+                if m:
+                    out.setdefault(m.group(1), []).append(m.group(2))
+            time.sleep(0.05)
     finally:
         sess.close()
     return out
@@ -204,9 +212,14 @@ def test_the_service_declares_nothing_outside_its_prefix(services: dict[str, Ser
     assert all(k.startswith(f"{PREFIX}/") for k in keys), declared
     assert set(declared) <= {"queryable", "subscriber", "token"}, declared  # no publisher without --odometry
     sess = session(connect=(served.endpoint,), mode="client")
+    tokens: list[str] = []
     try:
-        time.sleep(0.3)
-        tokens = [str(r.ok.key_expr) for r in sess.liveliness().get("**", timeout=3.0) if r.ok is not None]
+        def alive() -> bool:  # (just after the session opens, the answer can be empty)
+            answers = sess.liveliness().get("**", timeout=3.0)
+            tokens[:] = [str(r.ok.key_expr) for r in answers if r.ok is not None]
+            return bool(tokens)
+
+        wait_for(alive, 10.0)
     finally:
         sess.close()
     assert tokens and all(re.fullmatch(rf"{PREFIX}/alive/[0-9a-f]+-\d+", t) for t in tokens), tokens

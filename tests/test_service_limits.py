@@ -19,8 +19,8 @@ from service.errors import DeadlineExceededError, NoServiceError, ShuttingDownEr
 from service.protocol import HEADER_SIZE, Limits, decode_error, encode_align_request, encode_map_put
 
 from .conftest import assert_pose_close
-from .test_service_support import (pending_replies, replies, running_service, synthetic_pair, wait_for,
-                                    wait_idle)
+from .test_service_support import (pending_replies, replies, running_service, stopped, synthetic_pair,
+                                    wait_for, wait_idle, wait_working)
 
 PREFIX = "limtest"
 
@@ -59,16 +59,20 @@ def test_deadline_passes_in_the_queue(client: RegistrationClient, service: Any) 
     # the last test's request must be gone first, or it passes for the slow one below (a CI run's
     # did: the next request, sent on the instance's key, reached the worker before the slow one)
     assert wait_idle(service.health)
-    # 20 cm voxels keep the worker busy for seconds (2.7 s here), well past the second request's
-    # deadline on a faster machine too (the default settings took 0.45 s on CI: a race)
-    slow = client.session.get(f"{PREFIX}/align", timeout=30.0,
-                              payload=encode_align_request(src, tgt, config=RegistrationConfig(voxel_size=0.2)))
-    assert wait_for(lambda: service.health()["in_flight"] == 1, 5.0)
-    t0 = time.monotonic()
-    with pytest.raises(DeadlineExceededError, match=r"deadline of 0.\d+ s passed while the request waited") as info:
-        client.register(src, tgt, timeout=0.5)  # deadline 0.45 s, the worker busy for longer
-    waited = time.monotonic() - t0
-    assert info.value.code == "deadline_exceeded" and 0.35 < waited < 0.5  # answered before the client gave up
+    # the worker held, the first request stays in flight while the second waits (it was to keep
+    # the worker busy by taking long: 0.45 s by default on CI, and 0.47 s at 20 cm voxels here,
+    # which a faster machine can finish first)
+    with stopped(service._slots[0].pid):
+        slow = client.session.get(f"{PREFIX}/align", timeout=30.0, payload=encode_align_request(src, tgt))
+        assert wait_for(lambda: service.health()["in_flight"] == 1, 5.0)
+        t0 = time.monotonic()
+        # deadline 0.9 s; the answer comes at 0.85 s (MIN_RUN before it), before zenoh gives up at
+        # 1 s (a timeout of 0.5 s left 50 ms for the answer's way back)
+        with pytest.raises(DeadlineExceededError, match=r"deadline of 0\.9\d+ s passed while the request "
+                                                         r"waited") as info:
+            client.register(src, tgt, timeout=1.0)
+        waited = time.monotonic() - t0
+    assert info.value.code == "deadline_exceeded" and 0.75 < waited < 1.0  # before the client gave up
     first = pending_replies(slow)
     assert len(first) == 1 and first[0][0]  # the running request is not disturbed
 
@@ -78,9 +82,12 @@ def test_deadline_passes_during_the_work_and_the_stuck_worker_is_restarted(clien
     scene = synthetic.ground_scene(150_000, seed=5).data
     restarts = client.health()["worker_restarts"]
     t0 = time.monotonic()
-    with pytest.raises(DeadlineExceededError, match=r"no result within the deadline of 0\.6\d+ s"):
-        # 5 cm voxels on an 80 m scene: features for ~150k points take seconds
-        client.register(scene, scene + [1.0, 0.0, 0.0], config=RegistrationConfig(voxel_size=0.05), timeout=0.75)
+    with pytest.raises(DeadlineExceededError, match=r"no result within the deadline of 1\.3\d+ s"):
+        # 5 cm voxels on an 80 m scene: features for ~150k points take seconds (13 s here); the
+        # answer at the deadline, 1.35 s, comes before zenoh gives up at 1.5 s (a timeout of 0.75 s
+        # left 75 ms for it, and the 7 MB request's way there)
+        client.register(scene, scene + [1.0, 0.0, 0.0], config=RegistrationConfig(voxel_size=0.05),
+                        timeout=1.5)
     assert time.monotonic() - t0 < 1.5
     assert wait_for(lambda: client.health()["worker_restarts"] == restarts + 1, 10.0)
     assert wait_for(lambda: client.health()["workers_alive"] == 1, 30.0)
@@ -98,12 +105,13 @@ def test_a_worker_that_dies_is_answered_internal_and_restarted(client: Registrat
     src, tgt, t_true = synthetic_pair()
     restarts = client.health()["worker_restarts"]
     assert wait_idle(service.health)  # the last test's request does not pass for this one
-    # 20 cm voxels keep the worker busy for seconds: the default settings can finish within the
-    # 0.2 s below on a quiet machine, and the kill then came after the answer (seen once)
+    # killed once it is at work (wait_working), 20-40 ms into a registration of 0.47 s here (20 cm
+    # voxels); a kill 0.2 s after the request was taken came after the answer once, at the
+    # default settings
     pending = client.session.get(f"{PREFIX}/align", timeout=30.0,
                                  payload=encode_align_request(src, tgt, config=RegistrationConfig(voxel_size=0.2)))
     assert wait_for(lambda: service.health()["in_flight"] == 1, 5.0)
-    time.sleep(0.2)  # handed to the worker (the registration takes longer)
+    assert wait_working(service._slots[0].pid)  # handed to the worker (the registration takes longer)
     os.kill(service._slots[0].pid, signal.SIGKILL)
     answers = pending_replies(pending)
     assert len(answers) == 1 and not answers[0][0]
@@ -173,16 +181,19 @@ def test_stop_drains_in_flight_and_refuses_new_requests() -> None:
             results["first"] = c.register(src, tgt)
 
         th = threading.Thread(target=in_flight)
-        th.start()
-        assert wait_for(lambda: svc.health()["in_flight"] == 1, 5.0)
         stopper = threading.Thread(target=svc.stop, kwargs={"drain": True, "timeout": 20.0})
-        stopper.start()
-        assert wait_for(lambda: svc.health()["state"] == "draining", 5.0)
-        with pytest.raises(ShuttingDownError, match="the service is stopping") as info:
-            c.register(src, tgt, request_id="late-1")
-        assert info.value.request_id == "late-1"
-        got = replies(c.session, "draintest/maps/late", encode_map_put(tgt[:100], request_id="late-map"), 10.0)
-        assert [decode_error(raw)[::2] for ok, raw in got if not ok] == [("shutting_down", "late-map")], got
+        with stopped(svc._slots[0].pid):  # the first request stays in flight while the drain goes on
+            th.start()
+            assert wait_for(lambda: svc.health()["in_flight"] == 1, 5.0)
+            stopper.start()
+            assert wait_for(lambda: svc.health()["state"] == "draining", 5.0)
+            with pytest.raises(ShuttingDownError, match="the service is stopping") as info:
+                c.register(src, tgt, request_id="late-1")
+            assert info.value.request_id == "late-1"
+            got = replies(c.session, "draintest/maps/late", encode_map_put(tgt[:100], request_id="late-map"),
+                          10.0)
+            refused = [decode_error(raw)[::2] for ok, raw in got if not ok]
+            assert refused == [("shutting_down", "late-map")], got
         th.join(30.0)
         stopper.join(30.0)
         assert_pose_close(results["first"].transformation, t_true, 1.0, 0.1)  # answered, not dropped

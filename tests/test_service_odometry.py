@@ -6,6 +6,8 @@ faster than kiss-icp runs."""
 from __future__ import annotations
 
 import json
+import os
+import signal
 import threading
 import time
 from collections.abc import Iterator
@@ -127,8 +129,11 @@ def test_odometry_keeps_up_at_10_hz_and_matches_ground_truth(service: Any,
     try:
         poses, sub = _collect(pub_session, f"{PREFIX}/odometry/robot1/pose")
         ros, ros_sub = _collect(pub_session, runner.ros_key)
-        time.sleep(0.3)  # let the subscriptions reach the service
         pub = pub_session.declare_publisher(SCAN_KEY)
+        # the subscriptions have reached the service, and the service's subscriber this publisher
+        # (a fixed pause of 0.3 s stood for this)
+        assert wait_for(lambda: all(p.matching_status.matching for p in (runner._pub, runner._ros_pub, pub)),
+                        10.0)
         before = dict(runner.counts)
         t0 = time.monotonic()
         for k, m in enumerate(msgs):  # the sensor rate: one scan every 100 ms
@@ -139,7 +144,9 @@ def test_odometry_keeps_up_at_10_hz_and_matches_ground_truth(service: Any,
         assert wait_for(lambda: runner.counts["received"] - before["received"] == n, 10.0)
         assert wait_for(lambda: (runner.counts["processed"] + runner.counts["dropped"] + runner.counts["errors"]
                                  - before["processed"] - before["dropped"] - before["errors"]) == n, 20.0)
-        assert wait_for(lambda: len(poses) == runner.counts["processed"] - before["processed"], 5.0)
+        # the ROS pose of a scan goes out after its JSON one: both in
+        assert wait_for(lambda: len(poses) == len(ros) == runner.counts["processed"] - before["processed"],
+                        5.0)
         sub.undeclare()
         ros_sub.undeclare()
         pub.undeclare()
@@ -183,15 +190,26 @@ def test_frames_faster_than_processing_are_dropped_and_counted(service: Any,
     try:
         import zenoh
 
-        # back to back, none lost on the way: 5 ms apart, a quiet machine processed 8 of 12
+        # none lost on the way
         pub = pub_session.declare_publisher(SCAN_KEY, congestion_control=zenoh.CongestionControl.BLOCK)
-        time.sleep(0.3)
+        assert wait_for(lambda: pub.matching_status.matching, 10.0)
         before = dict(runner.counts)
         burst = [msgs[-1]] * 12  # the same scan again and again: the map stays consistent
-        for m in burst:
-            pub.put(m)
         n = len(burst)
-        assert wait_for(lambda: runner.counts["received"] - before["received"] == n, 10.0)
+        pid = runner._process.pid
+        # the odometry process is held while the first is taken for it and the other 11 come, as
+        # a scan that takes longer than they do would (sent 5 ms apart, a quiet machine processed
+        # 8 of 12, and back to back 2 to 5: the count was the machines' race)
+        os.kill(pid, signal.SIGSTOP)
+        try:
+            pub.put(burst[0])
+            got = runner.counts
+            assert wait_for(lambda: got["received"] - before["received"] == 1 and runner._slot is None, 10.0)
+            for m in burst[1:]:
+                pub.put(m)
+            assert wait_for(lambda: runner.counts["received"] - before["received"] == n, 10.0)
+        finally:
+            os.kill(pid, signal.SIGCONT)
         assert wait_for(lambda: (runner.counts["processed"] + runner.counts["dropped"]
                                  - before["processed"] - before["dropped"]) == n, 20.0)
         pub.undeclare()
@@ -199,7 +217,10 @@ def test_frames_faster_than_processing_are_dropped_and_counted(service: Any,
         pub_session.close()
     dropped = runner.counts["dropped"] - before["dropped"]
     processed = runner.counts["processed"] - before["processed"]
-    assert dropped >= n // 2 and processed >= 2, (dropped, processed)  # the first and the newest at least
+    # the first, and the newest of those that came while it was processed; each newer one
+    # replaced the one before it in the slot
+    assert (dropped, processed) == (n - 2, 2)
+    assert runner._process.pid == pid and runner.counts["errors"] == before["errors"]
 
 
 def test_an_empty_sample_is_a_refused_scan_not_the_odometry_processs_stop(

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import os
 import signal
 import socket
 import subprocess
@@ -178,6 +179,41 @@ def wait_for(pred: Any, timeout: float, interval: float = 0.05) -> bool:
             return True
         time.sleep(interval)
     return bool(pred())
+
+
+@contextlib.contextmanager
+def stopped(*pids: int) -> Iterator[None]:
+    """The processes held (SIGSTOP) inside, and let go on (SIGCONT) after. A worker held while it
+    has a request is a request in flight for as long as a test needs, on a machine of any speed:
+    requests meant to take long enough took 0.4-0.5 s here (20 cm voxels), and one that ended
+    first was a race lost (a CI run's)."""
+    for pid in pids:
+        os.kill(pid, signal.SIGSTOP)
+    try:
+        yield
+    finally:
+        for pid in pids:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGCONT)
+
+
+def worker_pids(pids: list[int]) -> list[int]:
+    """Those of ``pids`` that are multiprocessing's spawned workers (not its resource tracker)."""
+    return [p for p in pids if b"spawn_main" in Path(f"/proc/{p}/cmdline").read_bytes()]
+
+
+def cpu_ticks(pid: int) -> int:
+    """The CPU time process ``pid`` has used (user and system, in clock ticks)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return int(fields[11]) + int(fields[12])
+
+
+def wait_working(pid: int, timeout: float = 10.0) -> bool:
+    """Wait until process ``pid`` (an idle worker that was just handed a request) has used CPU
+    time: it has the request. (``in_flight`` counts it from when a slot takes it from the queue,
+    before the slot sends it, so a kill a fixed pause after that could come before the send.)"""
+    start = cpu_ticks(pid)
+    return wait_for(lambda: cpu_ticks(pid) >= start + 3, timeout, interval=0.01)
 
 
 def wait_idle(health: Any, timeout: float = 10.0) -> bool:

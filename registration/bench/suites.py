@@ -16,7 +16,6 @@ are selected, and every method sees exactly the same input.
 
 from __future__ import annotations
 
-import math
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
