@@ -179,9 +179,9 @@ class RecoveryConfig(Settings):
     ``deadline`` (seconds after the registration started; None: none) stops the search: past
     it, the search does not start, and no more poses get ICP (the best supported come first);
     the best of those refined to the finest scale is what it found (none: the estimate stays).
-    A refinement started runs to its end (tens to hundreds of ms), and the draw of poses is
-    not cut: ``samples`` bounds it (0.1-0.2 s per 20,000). The service sets it from a
-    request's deadline."""
+    A refinement (tens to hundreds of ms) is not started with less time left than the slowest
+    one before it took; one started runs to its end. The draw of poses is not cut: ``samples``
+    bounds it (0.1-0.2 s per 20,000). The service sets it from a request's deadline."""
 
     poses: int = Field(32, ge=0, le=1000)
     samples: int = Field(20_000, ge=1, le=200_000)  # compatible triples drawn: 0.1 s and 2 MB per 20,000
@@ -968,13 +968,15 @@ def _recover(level: _Scale, fine: _Scale, cfg: RegistrationConfig, timings: dict
     ranked = sorted(range(len(coarse)), key=lambda i: -agreement(coarse[i]))[:rc.refined]
     before = agreement(np.asarray(result.transformation))
     best: tuple[int, tuple[FloatArray, float, float, int, FloatArray], dict[str, Any]] | None = None
-    done = 0
+    done, slowest = 0, 0.0
     for i in ranked:
-        if time.perf_counter() >= t_end:
+        # not started with less time left than the slowest so far took: it would end past it
+        if time.perf_counter() + slowest >= t_end:
             break
         t0 = time.perf_counter()
         icp: dict[str, Any] = {}
         refined = _refine(level, fine, coarse[i], rcfg, icp, None)
+        slowest = max(slowest, time.perf_counter() - t0)
         _add_time(timings, "refine", t0)
         done += 1
         n = agreement(refined[0])

@@ -366,12 +366,14 @@ def test_a_registration_that_validates_nowhere_keeps_a_right_estimate() -> None:
     assert coarse.timings["features"] > coarse.timings["validate"], coarse.timings
 
 
-@pytest.mark.parametrize("passed", ["before the search", "after the draw", "after two refinements", "never"])
+@pytest.mark.parametrize("passed", ["before the search", "after the draw", "after two refinements",
+                                    "too near for another refinement", "never"])
 def test_the_recovery_search_stops_at_its_deadline(monkeypatch: pytest.MonkeyPatch, passed: str) -> None:
     """``recovery.deadline`` (seconds after the registration started): past it the search does
     not start, or gets no more poses ICP, and the best refined so far is what it found (none:
     the estimate stays). The clock is moved past it at each of those points; a deadline never
-    reached changes nothing."""
+    reached changes nothing. A refinement is not started with less time left than the slowest
+    one took: the clock moved during the first, to 60 % of the way, leaves 40 %."""
     import time as real_time
     from types import SimpleNamespace
 
@@ -398,6 +400,8 @@ def test_the_recovery_search_stops_at_its_deadline(monkeypatch: pytest.MonkeyPat
             in_search.append(1)
             if passed == "after two refinements" and len(in_search) == 3:
                 late[0] = 1e6
+            if passed == "too near for another refinement" and len(in_search) == 2:
+                late[0] = 6e4  # (in the first refinement's time: it took 6e4 s)
         return out
 
     monkeypatch.setattr(global_registration, "pose_hypotheses", drawn)
@@ -419,8 +423,9 @@ def test_the_recovery_search_stops_at_its_deadline(monkeypatch: pytest.MonkeyPat
         assert np.allclose(np.asarray(res.transformation), np.asarray(full.transformation), rtol=0.0, atol=1e-9)
         return
     assert rec["cut_by_deadline"] and not res.success, rec
-    if passed == "after two refinements":
-        assert rec["poses"] == rec_full["poses"] and rec["refined"] == 2, rec
+    if passed in ("after two refinements", "too near for another refinement"):
+        refined = 2 if passed == "after two refinements" else 1
+        assert rec["poses"] == rec_full["poses"] and rec["refined"] == refined, rec
         return
     assert rec["refined"] == 0 and not rec["replaced"], rec
     assert rec["poses"] == (0 if passed == "before the search" else rec_full["poses"]), rec
