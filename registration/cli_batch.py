@@ -248,10 +248,37 @@ def align_local(pair: BatchPair, config: Any) -> dict[str, Any]:
         return _failed(pair, exc)
 
 
-def _warm_worker() -> None:
+def _warm_worker(parent: int | None = None) -> None:
+    """Load the engine's kernels; in a process of ``--workers-local``, also end with its
+    ``parent`` (see :func:`_die_with`)."""
     from .robust import warmup
 
+    if parent is not None:
+        _die_with(parent)
     warmup()
+
+
+def _die_with(parent: int) -> None:
+    """This process killed when its ``parent`` ends. Its SIGINT and SIGTERM are blocked (see
+    :func:`_deaf_children`), so a parent killed outright (SIGKILL, the OOM killer) left it
+    waiting for work forever, and ``kill PID`` did not end it. Linux's ``PR_SET_PDEATHSIG``
+    sends it SIGKILL then; elsewhere a thread looks for the parent every second."""
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        watched = libc.prctl(1, int(signal.SIGKILL), 0, 0, 0) == 0  # 1: PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        watched = False
+    if not watched:
+        def watch() -> None:
+            while os.getppid() == parent:
+                time.sleep(1.0)
+            os._exit(1)
+
+        threading.Thread(target=watch, name="scanreg-parent", daemon=True).start()
+    if os.getppid() != parent:  # it ended before the watch began
+        os._exit(1)
 
 
 def align_remote(client: Any, pair: BatchPair, config: Any, timeout: float,
@@ -537,9 +564,10 @@ def _deaf_children(interrupt: _Interrupt) -> Iterator[None]:
     with them blocked (the mask goes through fork and exec) and never get them. A Ctrl-C from a
     terminal reaches every process of the group, and the run is the parent's to end: a worker it
     reached printed tracebacks (in its start-up imports, its warm-up, or waiting for work), and
-    a worker it killed broke the pool. The parent's own signal is not lost: another thread takes
-    it, or it waits here until the mask is restored. Meanwhile the handler only keeps it (a
-    signal just after the block would otherwise skip the restore), and it is raised after."""
+    a worker it killed broke the pool. The parent kills its workers when the run ends early, and
+    they die with it (:func:`_die_with`). The parent's own signal is not lost: another thread
+    takes it, or it waits here until the mask is restored. Meanwhile the handler only keeps it
+    (a signal just after the block would otherwise skip the restore), and it is raised after."""
     blocked = {signal.SIGINT, signal.SIGTERM}
     with interrupt.held():
         previous = signal.pthread_sigmask(signal.SIG_BLOCK, blocked)
@@ -572,8 +600,8 @@ def _in_process(pairs: list[BatchPair], config: Any, workers: int, emit: Callabl
     import multiprocessing as mp
 
     bar.update(task, description=f"starting {workers} processes")
-    others = set(mp.active_children())
-    with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_warm_worker) as pool:
+    with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_warm_worker,
+                                initargs=(os.getpid(),)) as pool:
         futures: list[cf.Future[dict[str, Any]]] = []
         try:
             with _deaf_children(interrupt):  # the processes start in the first submits
@@ -582,11 +610,14 @@ def _in_process(pairs: list[BatchPair], config: Any, workers: int, emit: Callabl
                 emit(fut.result())
         except BaseException:
             # the run ends here, and the pairs the workers are on would not be kept: they go at
-            # once, not when those pairs (and the ones queued for them) end. The futures are not
-            # cancelled: Python 3.11's pool, when its workers die, sets an exception on each
-            # one pending and fails on a cancelled one (InvalidStateError, a traceback printed)
-            for proc in set(mp.active_children()) - others:
-                proc.kill()
+            # once, not when those pairs (and the ones queued for them) end (a second signal
+            # meanwhile does not stop that: their signals are blocked, and the pool would run
+            # every pair left). The futures are not cancelled: Python 3.11's pool, when its
+            # workers die, sets an exception on each one pending and fails on a cancelled one
+            # (InvalidStateError, a traceback printed)
+            with interrupt.held():
+                for proc in list(getattr(pool, "_processes", {}).values()):  # (the pool's own, by pid)
+                    proc.kill()
             raise
 
 

@@ -337,6 +337,28 @@ def test_a_signal_to_the_whole_group_with_workers_local(scans: tuple[Path, np.nd
     assert proc.returncode == 128 + sig
 
 
+def test_the_workers_local_die_with_a_parent_killed_outright(scans: tuple[Path, np.ndarray],
+                                                             tmp_path: Path) -> None:
+    """Their SIGINT and SIGTERM blocked, the workers of a parent killed with SIGKILL (or by the
+    OOM killer) waited for work forever, and SIGTERM did not end them: they die with it now."""
+    d, _ = scans
+    (tmp_path / "many.csv").write_text(f"{d / 'src.npy'},{d / 'tgt.npy'}\n" * 200)
+    argv = [sys.executable, "-c", "from registration.cli import run; run()", "batch",
+            str(tmp_path / "many.csv"), "--out", str(tmp_path / "r.jsonl"), "--workers-local", "2"]
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            stdin=subprocess.DEVNULL, start_new_session=True)
+    try:
+        assert wait_for(lambda: any(p.stat().st_size for p in _partials(tmp_path)), 120.0)  # at work
+        workers = [p for p, cmd in _group(proc.pid).items() if "spawn_main" in cmd]
+        assert len(workers) == 2, _group(proc.pid)
+        proc.kill()
+        proc.wait(10.0)
+        assert wait_for(lambda: not _group(proc.pid), 10.0), _group(proc.pid)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+
+
 def test_an_interrupt_turned_into_another_error_still_ends_the_run(scans: tuple[Path, np.ndarray], tmp_path: Path,
                                                                     monkeypatch: pytest.MonkeyPatch,
                                                                     capsys: pytest.CaptureFixture[str]) -> None:

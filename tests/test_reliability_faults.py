@@ -37,15 +37,15 @@ from service.worker import WorkerMaps, handle
 
 from .conftest import rotation_error_deg
 from .test_reliability_load import Served, end_serve, load_pair, report, start_serve, wait_ready
-from .test_service_support import (endpoint, free_port, pending_replies, running_service, session, stopped,
-                                    wait_for, wait_idle, wait_working, worker_pids)
+from .test_service_support import (endpoint, free_port, pending_replies, reads, running_service, session,
+                                    stopped, wait_for, wait_idle, wait_working, worker_pids)
 
 PREFIX = "faulttest"
 SMALL = {"voxel_size": 1.0}  # with a pair's eighth: about 0.3 s a request
 SLOW = RegistrationConfig(voxel_size=0.2)
-"""For a request that must still run while a test takes a step or two (the kill of a worker at
-work, say): a KITTI pair in 0.4 s here, against 0.15-0.45 s at the default settings. What must
-last longer holds the worker (``stopped``)."""
+"""A KITTI pair in 0.4 s here, against 0.15-0.45 s at the default settings: for a worker killed
+5-10 ms after it has read its request (``wait_working``). A request that must stay in flight
+while a test takes steps holds its worker (``stopped``)."""
 
 
 @pytest.fixture(scope="module")
@@ -88,18 +88,19 @@ def test_worker_killed_mid_request_the_other_goes_on(service: Any, client: Regis
                                                      capsys: pytest.CaptureFixture[str]) -> None:
     restarts = service.health()["worker_restarts"]
     deadline = 20.0
-    # SLOW: the default settings took 0.45 s for both here, and the kill 0.3 s after they were
-    # handed out came 0.05-0.1 s before the answer
-    slow = SLOW
+    # killed once it has read its request (wait_working), 5-10 ms into a registration of 0.4 s
+    # (SLOW); the kill 0.3 s after they were handed out, at the default settings (0.45 s for both
+    # here), came 0.05-0.1 s before the answer
     payloads = {rid: encode_align_request(pair.source, pair.target, request_id=rid, deadline_ms=deadline * 1000,
-                                          dtype="<f4", config=slow) for rid in ("kill-a", "kill-b")}
+                                          dtype="<f4", config=SLOW) for rid in ("kill-a", "kill-b")}
     assert wait_idle(service.health)  # the last test's requests do not pass for these two
+    since = {s.pid: reads(s.pid) for s in service._slots}
     t0 = time.monotonic()
     pending = {rid: client.session.get(f"{PREFIX}/align", payload=p, timeout=deadline + 5) for rid, p in payloads.items()}
     assert wait_for(lambda: service.health()["in_flight"] == 2, 10.0)
     victim = next(s for s in service._slots if s.job is not None and s.job.request.request_id == "kill-a")
     other = next(s for s in service._slots if s is not victim)
-    assert wait_working(victim.pid) and wait_working(other.pid)  # both handed to their workers
+    assert wait_working(victim.pid, since[victim.pid]) and wait_working(other.pid, since[other.pid])
     os.kill(victim.pid, signal.SIGKILL)
     answers = {rid: pending_replies(h) for rid, h in pending.items()}
     answered_in = time.monotonic() - t0
@@ -502,12 +503,14 @@ def test_service_killed_outright_leaves_no_worker_behind(spare: dict[str, Any], 
         wait_ready(served)
         workers = list(served.workers)
         with served.client() as c:
-            pending = c.session.get(f"{served.prefix}/align", timeout=5.0, payload=encode_align_request(
-                pair.source, pair.target, dtype="<f4", deadline_ms=15_000, config=SLOW))
-            assert wait_for(lambda: c.health()["in_flight"] == 1, 10.0)
-            t0 = time.monotonic()
-            served.proc.kill()  # SIGKILL: no drain, no clean-up of its own
-            served.proc.wait(10.0)
+            # the worker held until its service is gone: the request is in flight when it goes
+            with stopped(*worker_pids(workers)):
+                pending = c.session.get(f"{served.prefix}/align", timeout=5.0, payload=encode_align_request(
+                    pair.source, pair.target, dtype="<f4", deadline_ms=15_000))
+                assert wait_for(lambda: c.health()["in_flight"] == 1, 10.0)
+                t0 = time.monotonic()
+                served.proc.kill()  # SIGKILL: no drain, no clean-up of its own
+                served.proc.wait(10.0)
             assert wait_for(lambda: not any(Path(f"/proc/{p}").exists() and _alive(p) for p in workers), 30.0), \
                 "a worker outlived its service"
             gone_in = time.monotonic() - t0

@@ -19,7 +19,7 @@ from service.errors import DeadlineExceededError, NoServiceError, ShuttingDownEr
 from service.protocol import HEADER_SIZE, Limits, decode_error, encode_align_request, encode_map_put
 
 from .conftest import assert_pose_close
-from .test_service_support import (pending_replies, replies, running_service, stopped, synthetic_pair,
+from .test_service_support import (pending_replies, reads, replies, running_service, stopped, synthetic_pair,
                                     wait_for, wait_idle, wait_working)
 
 PREFIX = "limtest"
@@ -88,7 +88,7 @@ def test_deadline_passes_during_the_work_and_the_stuck_worker_is_restarted(clien
         # left 75 ms for it, and the 7 MB request's way there)
         client.register(scene, scene + [1.0, 0.0, 0.0], config=RegistrationConfig(voxel_size=0.05),
                         timeout=1.5)
-    assert time.monotonic() - t0 < 1.5
+    assert time.monotonic() - t0 < 3.0  # at the deadline, not when the work ends (13 s)
     assert wait_for(lambda: client.health()["worker_restarts"] == restarts + 1, 10.0)
     assert wait_for(lambda: client.health()["workers_alive"] == 1, 30.0)
     src, tgt, t_true = synthetic_pair()
@@ -105,14 +105,16 @@ def test_a_worker_that_dies_is_answered_internal_and_restarted(client: Registrat
     src, tgt, t_true = synthetic_pair()
     restarts = client.health()["worker_restarts"]
     assert wait_idle(service.health)  # the last test's request does not pass for this one
-    # killed once it is at work (wait_working), 20-40 ms into a registration of 0.47 s here (20 cm
-    # voxels); a kill 0.2 s after the request was taken came after the answer once, at the
-    # default settings
+    # killed once it has read the request (wait_working), 5-10 ms into a registration of 0.47 s
+    # here (20 cm voxels); a kill 0.2 s after the request was taken came after the answer once,
+    # at the default settings
+    pid = service._slots[0].pid
+    since = reads(pid)
     pending = client.session.get(f"{PREFIX}/align", timeout=30.0,
                                  payload=encode_align_request(src, tgt, config=RegistrationConfig(voxel_size=0.2)))
     assert wait_for(lambda: service.health()["in_flight"] == 1, 5.0)
-    assert wait_working(service._slots[0].pid)  # handed to the worker (the registration takes longer)
-    os.kill(service._slots[0].pid, signal.SIGKILL)
+    assert wait_working(pid, since)
+    os.kill(pid, signal.SIGKILL)
     answers = pending_replies(pending)
     assert len(answers) == 1 and not answers[0][0]
     code, msg, _ = decode_error(answers[0][1])

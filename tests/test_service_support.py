@@ -187,33 +187,43 @@ def stopped(*pids: int) -> Iterator[None]:
     has a request is a request in flight for as long as a test needs, on a machine of any speed:
     requests meant to take long enough took 0.4-0.5 s here (20 cm voxels), and one that ended
     first was a race lost (a CI run's)."""
-    for pid in pids:
-        os.kill(pid, signal.SIGSTOP)
+    assert pids, "no process to hold"
+    held: list[int] = []
     try:
+        for pid in pids:
+            os.kill(pid, signal.SIGSTOP)
+            held.append(pid)
         yield
     finally:
-        for pid in pids:
+        for pid in held:
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGCONT)
 
 
 def worker_pids(pids: list[int]) -> list[int]:
     """Those of ``pids`` that are multiprocessing's spawned workers (not its resource tracker)."""
-    return [p for p in pids if b"spawn_main" in Path(f"/proc/{p}/cmdline").read_bytes()]
+    found = []
+    for p in pids:
+        with contextlib.suppress(OSError):
+            if b"spawn_main" in Path(f"/proc/{p}/cmdline").read_bytes():
+                found.append(p)
+    return found
 
 
-def cpu_ticks(pid: int) -> int:
-    """The CPU time process ``pid`` has used (user and system, in clock ticks)."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return int(fields[11]) + int(fields[12])
+def reads(pid: int) -> int:
+    """How many read system calls process ``pid`` has made (none while a worker waits for work)."""
+    for line in Path(f"/proc/{pid}/io").read_text().splitlines():
+        if line.startswith("syscr:"):
+            return int(line.split()[1])
+    raise AssertionError(f"no syscr in /proc/{pid}/io")
 
 
-def wait_working(pid: int, timeout: float = 10.0) -> bool:
-    """Wait until process ``pid`` (an idle worker that was just handed a request) has used CPU
-    time: it has the request. (``in_flight`` counts it from when a slot takes it from the queue,
-    before the slot sends it, so a kill a fixed pause after that could come before the send.)"""
-    start = cpu_ticks(pid)
-    return wait_for(lambda: cpu_ticks(pid) >= start + 3, timeout, interval=0.01)
+def wait_working(pid: int, since: int, timeout: float = 10.0) -> bool:
+    """Wait until worker ``pid`` has read since it had made ``since`` read calls (taken while it
+    waited for work, :func:`reads`): it has the request. (``in_flight`` counts a request from when
+    a slot takes it from the queue, before the slot sends it, so a kill a fixed pause after that
+    could come before the send; and an idle worker's CPU time grows too, its threads' spinning.)"""
+    return wait_for(lambda: reads(pid) > since, timeout, interval=0.005)
 
 
 def wait_idle(health: Any, timeout: float = 10.0) -> bool:
