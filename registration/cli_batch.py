@@ -262,12 +262,14 @@ def _die_with(parent: int) -> None:
     """This process killed when its ``parent`` ends. Its SIGINT and SIGTERM are blocked (see
     :func:`_deaf_children`), so a parent killed outright (SIGKILL, the OOM killer) left it
     waiting for work forever, and ``kill PID`` did not end it. Linux's ``PR_SET_PDEATHSIG``
-    sends it SIGKILL then; elsewhere a thread looks for the parent every second."""
+    sends it SIGKILL then (when the parent's thread that started it ends, strictly); elsewhere
+    a thread looks for the parent every second."""
     import ctypes
 
     try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        watched = libc.prctl(1, int(signal.SIGKILL), 0, 0, 0) == 0  # 1: PR_SET_PDEATHSIG
+        arg = ctypes.c_ulong  # (prctl takes unsigned longs after its option)
+        # 1: PR_SET_PDEATHSIG
+        watched = ctypes.CDLL(None).prctl(1, arg(signal.SIGKILL), arg(0), arg(0), arg(0)) == 0
     except (OSError, AttributeError):
         watched = False
     if not watched:
@@ -600,6 +602,8 @@ def _in_process(pairs: list[BatchPair], config: Any, workers: int, emit: Callabl
     import multiprocessing as mp
 
     bar.update(task, description=f"starting {workers} processes")
+    # (the workers start in the thread that submits, and die when it ends (_die_with): this one,
+    # which outlives the pool; none is started later, as max_tasks_per_child is not set)
     with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_warm_worker,
                                 initargs=(os.getpid(),)) as pool:
         futures: list[cf.Future[dict[str, Any]]] = []
@@ -616,7 +620,7 @@ def _in_process(pairs: list[BatchPair], config: Any, workers: int, emit: Callabl
             # workers die, sets an exception on each one pending and fails on a cancelled one
             # (InvalidStateError, a traceback printed)
             with interrupt.held():
-                for proc in list(getattr(pool, "_processes", {}).values()):  # (the pool's own, by pid)
+                for proc in list((getattr(pool, "_processes", None) or {}).values()):  # (the pool's own)
                     proc.kill()
             raise
 

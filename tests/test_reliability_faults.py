@@ -44,8 +44,8 @@ PREFIX = "faulttest"
 SMALL = {"voxel_size": 1.0}  # with a pair's eighth: about 0.3 s a request
 SLOW = RegistrationConfig(voxel_size=0.2)
 """A KITTI pair in 0.4 s here, against 0.15-0.45 s at the default settings: for a worker killed
-5-10 ms after it has read its request (``wait_working``). A request that must stay in flight
-while a test takes steps holds its worker (``stopped``)."""
+5-10 ms after it has begun to read its request (``wait_working``). A request that must stay in
+flight while a test takes steps holds its worker (``stopped``)."""
 
 
 @pytest.fixture(scope="module")
@@ -88,9 +88,9 @@ def test_worker_killed_mid_request_the_other_goes_on(service: Any, client: Regis
                                                      capsys: pytest.CaptureFixture[str]) -> None:
     restarts = service.health()["worker_restarts"]
     deadline = 20.0
-    # killed once it has read its request (wait_working), 5-10 ms into a registration of 0.4 s
-    # (SLOW); the kill 0.3 s after they were handed out, at the default settings (0.45 s for both
-    # here), came 0.05-0.1 s before the answer
+    # killed once it has begun to read its request (wait_working), 5-10 ms into a registration of
+    # 0.4 s (SLOW); the kill 0.3 s after they were handed out, at the default settings (0.45 s for
+    # both here), came 0.05-0.1 s before the answer
     payloads = {rid: encode_align_request(pair.source, pair.target, request_id=rid, deadline_ms=deadline * 1000,
                                           dtype="<f4", config=SLOW) for rid in ("kill-a", "kill-b")}
     assert wait_idle(service.health)  # the last test's requests do not pass for these two

@@ -105,9 +105,9 @@ def test_a_worker_that_dies_is_answered_internal_and_restarted(client: Registrat
     src, tgt, t_true = synthetic_pair()
     restarts = client.health()["worker_restarts"]
     assert wait_idle(service.health)  # the last test's request does not pass for this one
-    # killed once it has read the request (wait_working), 5-10 ms into a registration of 0.47 s
-    # here (20 cm voxels); a kill 0.2 s after the request was taken came after the answer once,
-    # at the default settings
+    # killed once it has begun to read the request (wait_working), 5-10 ms into a registration of
+    # 0.47 s here (20 cm voxels); a kill 0.2 s after the request was taken came after the answer
+    # once, at the default settings
     pid = service._slots[0].pid
     since = reads(pid)
     pending = client.session.get(f"{PREFIX}/align", timeout=30.0,

@@ -220,10 +220,18 @@ def reads(pid: int) -> int:
 
 def wait_working(pid: int, since: int, timeout: float = 10.0) -> bool:
     """Wait until worker ``pid`` has read since it had made ``since`` read calls (taken while it
-    waited for work, :func:`reads`): it has the request. (``in_flight`` counts a request from when
-    a slot takes it from the queue, before the slot sends it, so a kill a fixed pause after that
-    could come before the send; and an idle worker's CPU time grows too, its threads' spinning.)"""
-    return wait_for(lambda: reads(pid) > since, timeout, interval=0.005)
+    waited for work, :func:`reads`): it has begun to read the request. (``in_flight`` counts a
+    request from when a slot takes it from the queue, before the slot sends it, so a kill a fixed
+    pause after that could come before the send; and an idle worker's CPU time grows too, its
+    threads' spinning.)"""
+
+    def read() -> bool:
+        try:
+            return reads(pid) > since
+        except OSError:  # gone
+            return False
+
+    return wait_for(read, timeout, interval=0.005)
 
 
 def wait_idle(health: Any, timeout: float = 10.0) -> bool:
