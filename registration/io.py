@@ -666,6 +666,9 @@ _LAS_EVLR_HEADER = 60  # bytes of an extended one's
 _LAZ_MAX_CHUNK = 2**24  # points per LAZ chunk accepted (LASzip writes 50000)
 # layers of each LAZ 1.4 item type in a layered chunk (Byte14: one per extra byte)
 _LAZ_LAYERS = {10: 9, 11: 1, 12: 2, 13: 1}
+# bytes of each one's first point, stored whole at a chunk's start: its type's, whatever size
+# the laszip record gives it (as lazrs reads them; Byte14: the record's size)
+_LAZ_FIRST_POINT = {10: 30, 11: 6, 12: 8, 13: 29}
 
 
 def _library_failure(exc: BaseException) -> bool:
@@ -705,9 +708,10 @@ def _check_las_records(path: Path, laz: bool) -> tuple[int, str] | None:
 def _check_laz_chunks(path: Path, fh: BinaryIO, size: int, header_size: int, points_at: int,
                       nvlr: int) -> tuple[int, str] | None:
     """Refuse the LAZ sizes lazrs allocates before it reads what they describe (the process
-    aborts when the allocation fails): the chunk size of the laszip VLR (2^32 points), the count
-    of the chunk table (2^30 entries of 16 bytes), and in LAZ 1.4 layered chunks the byte sizes
-    of the layers (2^31 bytes, filled). Returns the most points the chunk table holds (chunks
+    aborts when the allocation fails, and when it does not, a 568-byte file took 4 GB resident):
+    the chunk size of the laszip VLR (2^32 points), the count of the chunk table (2^30 entries
+    of 16 bytes), the byte counts of its chunks (2 GB, filled), and in LAZ 1.4 layered chunks the
+    byte sizes of the layers (2^31 bytes, filled), read where lazrs reads them. Returns the most points the chunk table holds (chunks
     times a fixed chunk size, or the sum of variable chunks' counts) with how it was counted,
     or None when the table was not read."""
     record = b""
@@ -750,8 +754,6 @@ def _check_laz_chunks(path: Path, fh: BinaryIO, size: int, header_size: int, poi
               if 40 + 6 * k <= len(record)]
     # LAZ 1.4 items (layered whatever the compressor field says), of which lazrs reads the sizes
     layered = len(layout) == items and all(t in _LAZ_LAYERS or t == 14 for t, _ in layout)
-    if fixed and not layered:
-        return most
     try:
         import lazrs
 
@@ -763,18 +765,22 @@ def _check_laz_chunks(path: Path, fh: BinaryIO, size: int, header_size: int, poi
         raise
     if not fixed:
         most = (sum(int(points) for points, _ in table), f"{len(table)} chunks of variable size")
-    if not layered:
-        return most
     layers = sum(_LAZ_LAYERS.get(t, s) for t, s in layout)
-    first_point = sum(s for _, s in layout)
+    first_point = sum(_LAZ_FIRST_POINT.get(t, s) for t, s in layout)
     start = points_at + 8
-    for k, (_, nbytes) in enumerate(table):  # a chunk: its first point, a u32 point count, layer sizes
-        fh.seek(start + first_point + 4)
-        sizes = struct.unpack(f"<{layers}I", fh.read(4 * layers).ljust(4 * layers, b"\0"))
-        if sum(sizes) > size - min(start, size):
-            msg = (f"{path}: LAZ chunk {k} at byte {start} declares {layers} layers of {sum(sizes)} bytes, "
-                   f"but the file holds {size} bytes")
+    for k, (_, nbytes) in enumerate(table):
+        # lazrs reads a chunk's bytes whole, into a buffer of the size the table gives it
+        if nbytes > size - min(start, size):
+            msg = (f"{path}: the LAZ chunk table gives chunk {k} at byte {start} {nbytes} bytes, but the "
+                   f"file holds {size} bytes")
             raise InvalidInputError(msg)
+        if layered:  # a chunk: its first point, a u32 point count, the layers' sizes, the layers
+            fh.seek(start + first_point + 4)
+            sizes = struct.unpack(f"<{layers}I", fh.read(4 * layers).ljust(4 * layers, b"\0"))
+            if sum(sizes) > nbytes:
+                msg = (f"{path}: LAZ chunk {k} at byte {start} declares {layers} layers of {sum(sizes)} "
+                       f"bytes, but the chunk table gives it {nbytes} bytes")
+                raise InvalidInputError(msg)
         start += nbytes
     return most
 

@@ -130,6 +130,29 @@ LAZ_LAYER_SIZE = _b64(
 # the same file with the laszip record's compressor field 2 (pointwise) instead of 3 (layered):
 # lazrs decompresses Point14 items layered whatever that field says (found by CI, seed 1)
 LAZ_LAYER_SIZE_POINTWISE = LAZ_LAYER_SIZE[:429] + b"\x02" + LAZ_LAYER_SIZE[430:]
+# a Point14 item whose size the laszip record gives as 12318 bytes: the layer sizes were looked
+# for past its end, where there were none, and lazrs, which reads the type's 30 bytes, found one
+# of 2^32 - 2^16 bytes (found by a run of the CI's bounded fuzzing, seed 1)
+LAZ_POINT14_SIZE = _b64(
+    "TEFTRgAAAAAAAAAAAAAAAAAAAAAAAAAAAQRPVEhFUgAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAGxhc3B5IDIuNy4wAAAA",
+    "AAAAAAAAAAAAAAAjAAAAAAAAZgHqB3cB1QEAAAEAAACGHgAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAD8qfHSTWJQP/yp8dJN",
+    "YlA/exSuR+F6hD8AAAAAAEB/QAAAAAAAADXAAAAAAAAACEAAAAAAAEh/QAAAAAAASH9AAAAAAABAMsAAAAAAAEA1wAAAAAAA",
+    "ABhAAAAAAAAAGEAAAAAAAAAAAAAAAAAAAAAAAAAAAAEAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAA",
+    "AAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAA",
+    "AAAAAAAAAAAAAAAAAAAAAABsYXN6aXAgZW5jb2RlZAAAvFYoAGh0dHA6Ly8BAAAAAAAAAXJnAAAAAAAAAAAAAAAAAAAAAwAA",
+    "AAICAAAAAAAAUMMAAP////////////////////8BAAoAHjADACsCAAAAAAAA9AEAAB77//8sAQAAAAAAAAAAAAAAAAAAAAAA",
+    "AAAAAQAAAAQAAAAEAAAAAAAAAAAAAAAAAAAAAAAAAAAA//////////8AAAEAAAABAAAAAAAAAAEAAAA69wAAAA==",
+)  # 568 bytes
+# handcrafted: a LAS 1.2 point format 3 file (pointwise) whose chunk table gives its one chunk
+# 2 GB (lazrs.write_chunk_table): lazrs read the chunk into a buffer of that size, 2.1 GB resident
+LAZ_CHUNK_BYTES = _b64(
+    "TEFTRgAAAAAAAAAAAAAAAAAAAAAAAAAAAQJPVEhFUgAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAGxhc3B5IDIuNy4wAAAA",
+    "AAAAAAAAAAAAAAAAAAAAAAAAZgHqB+MATQEAAAEAAACDIgABAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAD8qfHSTWJQP/yp8dJN",
+    "YlA/exSuR+F6hD8AAAAAAEB/QAAAAAAAADTAAAAAAAAACEAAAAAAAEh/QAAAAAAASH9AAAAAAABANcAAAAAAAEA1wAAAAAAA",
+    "ABhAAAAAAAAAGEAAAGxhc3ppcCBlbmNvZGVkAAC8VjQAaHR0cDovL2xhc3ppcC5vcmcAAAAAAAAAAAAAAAAAAAACAAAAAgIA",
+    "AAAAAABQwwAA/////////////////////wMABgAUAAIABwAIAAIACAAGAAIAewEAAAAAAAD0AQAAHvv//ywBAAAAAAAAAAAA",
+    "AAAAAAAAAAAAAAAAAAAAAQAAAAAAAAABAAAA97XoUXUAAAA=",
+)  # 395 bytes
 SERVICE_DTYPE_LIST = _b64(
     "U1JFRwEAAACNAAAAeyJraW5kIjoiYWxpZ24iLCJ0YXJnZXRfbWFwIjoic3RyZWV0XzEiLCJidWZmZXJzIjpbeyJuYW1lIjoi"
     "c291cmNlIiwiZW5jb2RpbmciOiJhcnJheSIsImR0eXBlIjoiPGY4IiwiZHR5cGUiOls4LDNdLCJvZmZzZXQiOjAsIm5ieXRl"
@@ -292,10 +315,16 @@ def test_las_record_counts_beyond_the_file(tmp_path: Path, name: str, data: byte
     (LAZ_CHUNK_TABLE, (r"the LAZ chunk table at byte 379 declares 1879048193 chunks, more than the file's "
                        r"392 bytes can hold")),
     (LAZ_CHUNK_SIZE, r"the LAZ chunk size is 1885960819 points, more than 16777216"),
-    (LAZ_RUST_PANIC, r"not a readable LAZ file \(PanicException: capacity overflow\)"),
-    (LAZ_LAYER_SIZE, (r"LAZ chunk 0 at byte 477 declares 9 layers of 2147483652 bytes, but the file holds "
-                      r"568")),
+    # (this one made lazrs panic, "capacity overflow", before its chunk's byte count was checked)
+    (LAZ_RUST_PANIC, (r"the LAZ chunk table gives chunk 0 at byte 341 18446744073709551573 bytes, but the "
+                      r"file holds 392 bytes")),
+    (LAZ_LAYER_SIZE, (r"LAZ chunk 0 at byte 477 declares 9 layers of 2147483652 bytes, but the chunk table "
+                      r"gives it 78 bytes")),
     (LAZ_LAYER_SIZE_POINTWISE, r"LAZ chunk 0 at byte 477 declares 9 layers of 2147483652 bytes"),
+    (LAZ_POINT14_SIZE, (r"LAZ chunk 0 at byte 477 declares 9 layers of 8589934598 bytes, but the chunk table "
+                        r"gives it 78 bytes")),
+    (LAZ_CHUNK_BYTES, (r"the LAZ chunk table gives chunk 0 at byte 341 2000000000 bytes, but the file holds "
+                       r"395 bytes")),
 ])
 def test_laz_files_that_broke_lazrs(tmp_path: Path, data: bytes, pattern: str) -> None:
     """fuzzer (points_laz): lazrs allocated the declared chunk table (2^30+ entries of 16 bytes) or
@@ -303,7 +332,9 @@ def test_laz_files_that_broke_lazrs(tmp_path: Path, data: bytes, pattern: str) -
     failed", under the fuzzer's 1 GiB cap; a machine without the cap tries 30 GB); another file
     made it panic, and pyo3's PanicException (a BaseException) escaped; in a LAZ 1.4 (layered) chunk
     a layer size of 2^31 bytes made lazrs allocate and fill 2 GiB (2.1 GB resident, then an
-    error) for a 568-byte file (found by the CI run itself, seed 1)."""
+    error) for a 568-byte file (found by the CI run itself, seed 1), and one of 2^32 - 2^16 bytes
+    4 GB, where an item's size in the laszip record was not its type's; a chunk table that gave
+    a chunk 2 GB made lazrs read it into a buffer of that size (2.1 GB resident)."""
     pytest.importorskip("laspy")
     pytest.importorskip("lazrs")
     with pytest.raises(InvalidInputError, match=pattern):
