@@ -711,9 +711,9 @@ def _check_laz_chunks(path: Path, fh: BinaryIO, size: int, header_size: int, poi
     aborts when the allocation fails, and when it does not, a 568-byte file took 4 GB resident):
     the chunk size of the laszip VLR (2^32 points), the count of the chunk table (2^30 entries
     of 16 bytes), the byte counts of its chunks (2 GB, filled), and in LAZ 1.4 layered chunks the
-    byte sizes of the layers (2^31 bytes, filled), read where lazrs reads them. Returns the most points the chunk table holds (chunks
-    times a fixed chunk size, or the sum of variable chunks' counts) with how it was counted,
-    or None when the table was not read."""
+    byte sizes of the layers (2^31 bytes, filled), read where lazrs reads them. Returns the most
+    points the chunk table holds (chunks times a fixed chunk size, or the sum of variable
+    chunks' counts) with how it was counted, or None when the table was not read."""
     record = b""
     pos = header_size
     for _ in range(nvlr):
