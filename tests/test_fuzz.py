@@ -27,7 +27,10 @@ CI_RUNS = {name: 20_000 for name, t in TARGETS.items() if t.listed}
 # others 5,000-15,000
 CI_RUNS |= {"points_laz": 10_000, "manifest_toml": 10_000}
 SOAK_RUNS = 1_000_000
-SEED = 1  # the fuzzer's random seed: the CI run is the same run every time
+# the fuzzer's random seed. A run is not repeated exactly (three of points_laz at seed 1 kept
+# corpora of 23, 25 and 26 inputs; with PYTHONHASHSEED fixed, 24, 25 and 24): the CI run can draw
+# an input no run before it did (finding 26 of RELIABILITY.md was one)
+SEED = 1
 
 RUNNABLE = [name for name in CI_RUNS if available(TARGETS[name]) is None]
 SKIPPED = {name: available(TARGETS[name]) for name in CI_RUNS if name not in RUNNABLE}
