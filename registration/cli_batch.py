@@ -331,15 +331,23 @@ class _Tally:
 
 
 def _run_all(pairs: list[BatchPair], submit: Callable[[BatchPair], cf.Future[dict[str, Any]]],
-             emit: Callable[[dict[str, Any]], None]) -> None:
+             emit: Callable[[dict[str, Any]], None],
+             starting: contextlib.AbstractContextManager[Any] | None = None,
+             abandon: Callable[[list[cf.Future[dict[str, Any]]]], None] | None = None) -> None:
+    """Submit every pair (inside ``starting``) and emit the records as they come; on any
+    exception, ``abandon`` the futures (by default, cancel those not started) and raise it."""
     futures: list[cf.Future[dict[str, Any]]] = []
     try:
-        futures.extend(submit(p) for p in pairs)
+        with starting if starting is not None else contextlib.nullcontext():
+            futures.extend(submit(p) for p in pairs)
         for fut in cf.as_completed(futures):
             emit(fut.result())
     except BaseException:
-        for f in futures:
-            f.cancel()
+        if abandon is not None:
+            abandon(futures)
+        else:
+            for f in futures:
+                f.cancel()
         raise
 
 
@@ -606,13 +614,8 @@ def _in_process(pairs: list[BatchPair], config: Any, workers: int, emit: Callabl
     # which outlives the pool; none is started later, as max_tasks_per_child is not set)
     with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_warm_worker,
                                 initargs=(os.getpid(),)) as pool:
-        futures: list[cf.Future[dict[str, Any]]] = []
-        try:
-            with _deaf_children(interrupt):  # the processes start in the first submits
-                futures.extend(pool.submit(align_local, p, config) for p in pairs)
-            for fut in cf.as_completed(futures):
-                emit(fut.result())
-        except BaseException:
+
+        def kill_workers(_futures: list[cf.Future[dict[str, Any]]]) -> None:
             # the run ends here, and the pairs the workers are on would not be kept: they go at
             # once, not when those pairs (and the ones queued for them) end (a second signal
             # meanwhile does not stop that: their signals are blocked, and the pool would run
@@ -622,7 +625,10 @@ def _in_process(pairs: list[BatchPair], config: Any, workers: int, emit: Callabl
             with interrupt.held():
                 for proc in list((getattr(pool, "_processes", None) or {}).values()):  # (the pool's own)
                     proc.kill()
-            raise
+
+        # the processes start in the first submits
+        _run_all(pairs, lambda p: pool.submit(align_local, p, config), emit, _deaf_children(interrupt),
+                 kill_workers)
 
 
 def _client(connect: tuple[str, ...], prefix: str, timeout: float) -> Any:

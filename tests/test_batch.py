@@ -23,7 +23,7 @@ from registration.io import write_points
 from registration.poses import write_pose
 
 from .conftest import assert_pose_close
-from .test_service_support import running_service, synthetic_pair, wait_for
+from .test_service_support import running_service, synthetic_pair, wait_for, worker_pids
 
 ALIGN_FIELDS = {"transformation", "success", "fitness", "inlier_rmse", "num_inliers", "num_correspondences",
                 "timings"}
@@ -275,15 +275,14 @@ def test_an_interrupted_run_leaves_out_as_it_was(scans: tuple[Path, np.ndarray],
         f"the results so far are in {partial}"]
 
 
-def _group(pgid: int) -> dict[int, str]:
-    """The processes of process group ``pgid``: their command lines by pid."""
-    found = {}
+def _group(pgid: int) -> list[int]:
+    """The processes of process group ``pgid`` (not the zombies)."""
+    found = []
     for stat in Path("/proc").glob("[0-9]*/stat"):
         with contextlib.suppress(OSError, ValueError, IndexError):
             fields = stat.read_text().rsplit(")", 1)[1].split()
             if int(fields[2]) == pgid and fields[0] != "Z":
-                cmdline = (stat.parent / "cmdline").read_bytes()
-                found[int(stat.parent.name)] = cmdline.replace(b"\0", b" ").decode()
+                found.append(int(stat.parent.name))
     return found
 
 
@@ -307,7 +306,7 @@ def test_a_signal_to_the_whole_group_with_workers_local(scans: tuple[Path, np.nd
         t_end = time.monotonic() + 120
         while time.monotonic() < t_end and proc.poll() is None:
             if when == "starting":  # both workers exist: they are importing, or warming up
-                if sum("spawn_main" in cmd for cmd in _group(proc.pid).values()) == 2:
+                if len(worker_pids(_group(proc.pid))) == 2:
                     break
             elif any(p.stat().st_size for p in _partials(tmp_path)):  # a pair has finished
                 break
@@ -349,8 +348,7 @@ def test_the_workers_local_die_with_a_parent_killed_outright(scans: tuple[Path, 
                             stdin=subprocess.DEVNULL, start_new_session=True)
     try:
         assert wait_for(lambda: any(p.stat().st_size for p in _partials(tmp_path)), 120.0)  # at work
-        workers = [p for p, cmd in _group(proc.pid).items() if "spawn_main" in cmd]
-        assert len(workers) == 2, _group(proc.pid)
+        assert len(worker_pids(_group(proc.pid))) == 2, _group(proc.pid)
         proc.kill()
         proc.wait(10.0)
         assert wait_for(lambda: not _group(proc.pid), 10.0), _group(proc.pid)
