@@ -101,8 +101,14 @@ def test_the_worker_answers_the_same_from_a_block_and_from_the_pipe(block: Block
     assert ref is not None
     shared = handle(WorkerMaps(2), {**base, "source": None, "target": None, "shared": ref})
     assert piped["ok"] and shared["ok"] and "shared_kept" not in shared
-    assert shared["result"]["transformation"] == piped["result"]["transformation"]
-    assert shared["result"]["num_inliers"] == piped["result"]["num_inliers"]
+    # The same scans, so the same inliers and the same decision. The pose is the same to 1e-9,
+    # not bit for bit: CI once saw the two differ by 1-2 units in the last place (8.9e-16 in a
+    # translation of 1.9 m, 1.1e-16 in one rotation entry), as threaded sums in the refinement
+    # can from one run to the next (test_pipeline says the same of the recovery search).
+    for key in ("num_inliers", "num_correspondences", "success"):
+        assert shared["result"][key] == piped["result"][key], key
+    np.testing.assert_allclose(shared["result"]["transformation"], piped["result"]["transformation"],
+                               rtol=0.0, atol=1e-9)
     block.drop()
     gone = handle(WorkerMaps(2), {**base, "source": None, "target": None, "shared": ref})
     assert not gone["ok"] and gone["code"] == "internal" and "shared block is gone" in gone["message"]
