@@ -162,11 +162,9 @@ def test_align_out_refuses_a_folder_and_the_scans(align_scans: tuple[Path, np.nd
 
 
 def _closed_port() -> int:
-    import socket
+    from .test_service_support import free_port  # (below the ephemeral range: see there)
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    return free_port()
 
 
 def test_align_rerun_sinks_that_cannot_be_used_are_one_line(align_scans: tuple[Path, np.ndarray],

@@ -7,6 +7,7 @@ import json
 import subprocess
 import zlib
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -347,7 +348,8 @@ def test_feature_agreement_leaves_blank_descriptors_out() -> None:
     assert scale.agreement(np.eye(4), 0.6, 0) == 0  # every point on itself, none counted
 
 
-def test_a_registration_that_validates_nowhere_keeps_a_right_estimate() -> None:
+def test_a_registration_that_validates_nowhere_keeps_a_right_estimate(
+        monkeypatch: pytest.MonkeyPatch) -> None:
     """Validation made impossible (fitness 1.0 required): nothing is trusted, the recovery search
     runs and, the estimate so far being right, keeps it or returns one as right."""
     source, target, t_true = _scene_pair(2)
@@ -361,9 +363,23 @@ def test_a_registration_that_validates_nowhere_keeps_a_right_estimate() -> None:
     off = register(source, target, RegistrationConfig(validation={"min_fitness": 1.0}, recovery={"poses": 0}))
     assert "recovery" not in off.diagnostics and not off.success
     # with the finest scale left out of the scales, its features are computed for the search and
-    # counted as features (0.4 s of them were counted as validation, against 0.05 s of its own)
+    # counted as features (0.4 s of them were counted as validation once): the features' time
+    # covers every FPFH call's own time, whatever else the machine is doing
+    import registration.features
+
+    fpfh, spent = registration.features.compute_fpfh, []
+
+    def timed(*args: Any, **kwargs: Any) -> Any:
+        t0 = time.perf_counter()
+        try:
+            return fpfh(*args, **kwargs)
+        finally:
+            spent.append(time.perf_counter() - t0)
+
+    monkeypatch.setattr(registration.features, "compute_fpfh", timed)
     coarse = register(source, target, RegistrationConfig(validation={"min_fitness": 1.0}, scales=(2.5,)))
-    assert coarse.timings["features"] > coarse.timings["validate"], coarse.timings
+    assert len(spent) == 4 and coarse.diagnostics["recovery"]["refined"] >= 1, (spent, coarse.diagnostics)
+    assert coarse.timings["features"] >= sum(spent), (spent, coarse.timings)
 
 
 @pytest.mark.parametrize("passed", ["before the search", "after the draw", "after two refinements",

@@ -26,13 +26,14 @@ import warnings
 from collections import Counter, defaultdict
 from collections.abc import Iterator
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 import pytest
 
 from registration import RegistrationConfig
-from service.client import RegistrationClient, ServiceView
+from service.client import REFUSED_PAUSE, RegistrationClient, ServiceView
 from service.errors import BusyError, ProtocolError, ServiceError, UnknownMapError
 from service.protocol import decode_request, encode_error, encode_reply
 from service.router import ZenohRouter, find_zenohd
@@ -407,7 +408,11 @@ def test_one_answer_per_request_and_only_its_own(meeting_point: tuple[Any, str],
         other.close()
 
 
-def test_the_view_follows_tokens_health_and_own_requests() -> None:
+def test_the_view_follows_tokens_health_and_own_requests(monkeypatch: pytest.MonkeyPatch) -> None:
+    import service.client
+
+    clock = [1000.0]  # the view's clock, moved by the test alone (a stall must not end the pause)
+    monkeypatch.setattr(service.client, "time", SimpleNamespace(monotonic=lambda: clock[0]))
     view = ServiceView("p", seed=0)
     for key in ("p/alive/a-0", "p/alive/a-1", "p/alive/b-x-0", "p/alive/junk", "q/alive/c-0", "p/alive/d-\u00b2"):
         view.token(key, True)
@@ -420,6 +425,12 @@ def test_the_view_follows_tokens_health_and_own_requests() -> None:
     assert view.pick() == "a"  # b-x: 3 of ours + 1 on one worker; a: (5 + 1) / 2
     view.refused("a", "busy")
     assert view.pick() == "b-x" and view.pick({"b-x"}) == "a"  # refused just now: last resort
+    view.health({"instance": "a", "queue_depth": 0, "in_flight": 0, "queue_size": 8, "state": "serving"})
+    clock[0] += REFUSED_PAUSE - 0.01
+    assert view.pick() == "b-x"  # a is idle now, but was refused within the pause
+    clock[0] += 0.02
+    assert view.pick() == "a"  # the pause is over: by load again
+    view.refused("a", "busy")  # (full again: the queue_size it gave)
     for _ in range(3):
         view.end("b-x")
     view.token("p/alive/b-x-0", False)

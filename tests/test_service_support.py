@@ -7,6 +7,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -30,8 +31,36 @@ KITTI_TR = np.array([
 ])
 
 
+def _ephemeral_low() -> int:
+    try:
+        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 0
+
+
+_EPHEMERAL_LOW = _ephemeral_low()
+_HANDED: set[int] = set()
+_PORTS = random.Random(os.getpid())
+
+
 def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+    """A loopback TCP port nothing listens on, below the kernel's ephemeral range where there is
+    room: a port the kernel gave (bind to 0) and the test then freed can be taken, before the
+    service listens on it, as the source port of any outgoing connection; one below the range
+    cannot. A port is handed out once per process."""
+    lo, hi = 10_000, min(_EPHEMERAL_LOW, 30_000)
+    for _ in range(200 if hi - lo >= 1000 else 0):
+        port = _PORTS.randrange(lo, hi)
+        if port in _HANDED:
+            continue
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+        _HANDED.add(port)
+        return port
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:  # no room below the range
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
 

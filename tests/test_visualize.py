@@ -157,9 +157,9 @@ def test_sink_arguments_are_checked(tmp_path: Path) -> None:
 
 
 def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    from .test_service_support import free_port  # (below the ephemeral range: see there)
+
+    return free_port()
 
 
 @pytest.mark.skipif(not Path(RERUN).exists(), reason="the rerun binary is not installed")
