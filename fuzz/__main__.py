@@ -17,7 +17,9 @@ not a swapping machine).
 from them next time (default: a temporary folder, deleted). Findings are saved to
 ``--artifacts DIR/TARGET/`` (default ``fuzz-findings/``) as ``crash-*``, ``timeout-*`` or
 ``oom-*`` files; ``--reproduce`` replays such files. Exit status: 0 when no target found
-anything, 1 when one did, 2 for a bad command line or a target that could not start.
+anything, 1 when one did, 2 for a bad command line or a target that could not start. Cut short
+by SIGINT or SIGTERM (``timeout``), the run stops its worker, removes its scratch folder and
+exits 130 or 143; killed outright, its worker and target die with it.
 
 This runner imports nothing of scanreg (only the worker does), so it starts at once.
 """
@@ -25,14 +27,16 @@ This runner imports nothing of scanreg (only the worker does), so it starts at o
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Generator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -119,7 +123,7 @@ def _fuzzer_args(target: str, root: Path, args: argparse.Namespace) -> list[str]
     return flags + [str(corpus), str(workdir / "seeds")]  # new inputs go to the first folder
 
 
-def run_targets(names: list[str], args: argparse.Namespace) -> Iterator[Outcome]:
+def run_targets(names: list[str], args: argparse.Namespace) -> Generator[Outcome, None, None]:
     """Fuzz (or, with ``args.reproduce``, replay files on) each target in a process of its own,
     forked in turn by one worker that imported scanreg once; outcomes as the targets end."""
     root = Path(tempfile.mkdtemp(prefix="scanreg-fuzz-", dir=_scratch_root()))
@@ -128,17 +132,25 @@ def run_targets(names: list[str], args: argparse.Namespace) -> Iterator[Outcome]
             (root / name).mkdir()
             (root / name / "args.json").write_text(json.dumps(_fuzzer_args(name, root, args)))
         cmd = [sys.executable, "-m", "fuzz.worker", "--many", str(root), *names]
-        with subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=_environment(args.max_alloc_mb),
-                              cwd=REPOSITORY) as worker:
+        env = _environment(args.max_alloc_mb) | {"SCANREG_FUZZ_PARENT": str(os.getpid())}
+        # the worker and its targets in a process group of their own, which the runner ends
+        # when it ends early (a signal, an error); they die with the runner killed outright
+        with subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=env, cwd=REPOSITORY,
+                              start_new_session=True) as worker:
             assert worker.stdout is not None
-            for line in worker.stdout:
-                name, code, seconds = line.split()
-                log_path = root / name / "fuzzer.log"
-                log = log_path.read_text(errors="replace") if log_path.exists() else ""
-                outcome = _summarise(name, int(code), log, float(seconds))
-                if args.reproduce and outcome.finding is None:
-                    outcome.runs = len(args.reproduce)
-                yield outcome
+            try:
+                for line in worker.stdout:
+                    name, code, seconds = line.split()
+                    log_path = root / name / "fuzzer.log"
+                    log = log_path.read_text(errors="replace") if log_path.exists() else ""
+                    outcome = _summarise(name, int(code), log, float(seconds))
+                    if args.reproduce and outcome.finding is None:
+                        outcome.runs = len(args.reproduce)
+                    yield outcome
+            except BaseException:  # a signal, the caller done early (GeneratorExit): the worker too
+                with contextlib.suppress(ProcessLookupError, PermissionError):
+                    os.killpg(worker.pid, signal.SIGKILL)
+                raise
         if worker.returncode != 0:
             raise SystemExit(f"the fuzz worker failed (exit status {worker.returncode}); see above")
     finally:
@@ -205,13 +217,35 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{name}: skipped, {why}", flush=True)
         names = [name for name, why, _ in listed if why == "ok"]
     status = 0
-    for outcome in run_targets(names, args):
-        _report(outcome, args.verbose)
-        if outcome.finding in {kind for _, kind in _KINDS}:
-            status = max(status, 1)
-        elif outcome.finding is not None or outcome.returncode != 0:
-            status = 2  # the target could not start (a refused seed, a missing package, ...)
+    # SIGTERM (timeout, kill) ends the run as Ctrl-C does: the worker stopped, the scratch
+    # folder in /dev/shm removed; the exit status is 128 + the signal's number
+    signal.signal(signal.SIGTERM, _terminated)
+    try:
+        with contextlib.closing(run_targets(names, args)) as outcomes:  # (closed early: cleaned up at once)
+            for outcome in outcomes:
+                _report(outcome, args.verbose)
+                if outcome.finding in {kind for _, kind in _KINDS}:
+                    status = max(status, 1)
+                elif outcome.finding is not None or outcome.returncode != 0:
+                    status = 2  # the target could not start (a refused seed, a missing package, ...)
+    except KeyboardInterrupt:
+        return _cut_short("interrupted (SIGINT)", signal.SIGINT)
+    except _Terminated:
+        return _cut_short("terminated (SIGTERM)", signal.SIGTERM)
     return status
+
+
+def _cut_short(what: str, sig: int) -> int:
+    print(f"python -m fuzz: {what}; the targets not reported did not finish", file=sys.stderr)
+    return 128 + sig
+
+
+class _Terminated(Exception):
+    """SIGTERM, raised in the main thread."""
+
+
+def _terminated(signum: int, frame: object) -> None:
+    raise _Terminated
 
 
 if __name__ == "__main__":

@@ -142,12 +142,18 @@ def main(argv: list[str]) -> None:
     if len(argv) < 3 or argv[0] != "--many":
         sys.exit("usage: python -m fuzz.worker --many ROOT TARGET [TARGET ...] | --list")
     root, names = Path(argv[1]), argv[2:]
+    from registration.cli_batch import die_with
+
+    if os.environ.get("SCANREG_FUZZ_PARENT", "").isdigit():  # the runner, killed outright: this too
+        die_with(int(os.environ["SCANREG_FUZZ_PARENT"]))
     from . import targets  # noqa: F401  (imported once, before the forks)
 
+    me = os.getpid()
     for name in names:
         start = time.perf_counter()
         pid = os.fork()
         if pid == 0:
+            die_with(me)  # (a forked child does not inherit it)
             _child(name, root / name)
         _, status = os.waitpid(pid, 0)
         code = os.waitstatus_to_exitcode(status)

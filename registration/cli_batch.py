@@ -250,20 +250,22 @@ def align_local(pair: BatchPair, config: Any) -> dict[str, Any]:
 
 def _warm_worker(parent: int | None = None) -> None:
     """Load the engine's kernels; in a process of ``--workers-local``, also end with its
-    ``parent`` (see :func:`_die_with`)."""
+    ``parent`` (see :func:`die_with`)."""
     from .robust import warmup
 
     if parent is not None:
-        _die_with(parent)
+        die_with(parent)
     warmup()
 
 
-def _die_with(parent: int) -> None:
-    """This process killed when its ``parent`` ends. Its SIGINT and SIGTERM are blocked (see
-    :func:`_deaf_children`), so a parent killed outright (SIGKILL, the OOM killer) left it
-    waiting for work forever, and ``kill PID`` did not end it. Linux's ``PR_SET_PDEATHSIG``
-    sends it SIGKILL then (when the parent's thread that started it ends, strictly); elsewhere
-    a thread looks for the parent every second."""
+def die_with(parent: int) -> None:
+    """This process killed when its ``parent`` (a pid) ends. A worker's SIGINT and SIGTERM are
+    blocked (see :func:`_deaf_children`), so a parent killed outright (SIGKILL, the OOM killer)
+    left it waiting for work forever, and ``kill PID`` did not end it; the fuzz runner's worker
+    would go on fuzzing. Linux's ``PR_SET_PDEATHSIG`` sends it SIGKILL then (when the parent's
+    thread that started it ends, strictly); elsewhere a thread looks for the parent every
+    second (a thread does not survive a fork: a forked child calls this again). A parent
+    already gone ends this process at once."""
     import ctypes
 
     try:
@@ -575,7 +577,7 @@ def _deaf_children(interrupt: _Interrupt) -> Iterator[None]:
     terminal reaches every process of the group, and the run is the parent's to end: a worker it
     reached printed tracebacks (in its start-up imports, its warm-up, or waiting for work), and
     a worker it killed broke the pool. The parent kills its workers when the run ends early, and
-    they die with it (:func:`_die_with`). The parent's own signal is not lost: another thread
+    they die with it (:func:`die_with`). The parent's own signal is not lost: another thread
     takes it, or it waits here until the mask is restored. Meanwhile the handler only keeps it
     (a signal just after the block would otherwise skip the restore), and it is raised after."""
     blocked = {signal.SIGINT, signal.SIGTERM}
@@ -610,7 +612,7 @@ def _in_process(pairs: list[BatchPair], config: Any, workers: int, emit: Callabl
     import multiprocessing as mp
 
     bar.update(task, description=f"starting {workers} processes")
-    # (the workers start in the thread that submits, and die when it ends (_die_with): this one,
+    # (the workers start in the thread that submits, and die when it ends (die_with): this one,
     # which outlives the pool; none is started later, as max_tasks_per_child is not set)
     with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_warm_worker,
                                 initargs=(os.getpid(),)) as pool:

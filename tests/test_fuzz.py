@@ -10,8 +10,12 @@ from __future__ import annotations
 import base64
 import os
 import re
+import shutil
+import signal
 import subprocess
 import sys
+import tempfile
+import time
 from collections import defaultdict
 from pathlib import Path
 
@@ -114,6 +118,69 @@ def test_the_harness_finds_a_planted_bug_by_fuzzing(tmp_path: Path) -> None:
     assert proc.returncode == 1 and "selftest: FINDING" in proc.stdout, proc.stdout + proc.stderr
     saved = list((tmp_path / "a" / "selftest").iterdir())
     assert len(saved) == 1 and saved[0].read_bytes().startswith((b"BUG", b"OOM", b"HANG"))
+
+
+def _holding(root: Path) -> list[int]:
+    """The processes whose command line names ``root``: the fuzz worker and its forked target."""
+    pids = []
+    for proc in Path("/proc").iterdir():
+        if proc.name.isdigit():
+            try:
+                cmdline = (proc / "cmdline").read_bytes()
+                stat = (proc / "stat").read_text()
+            except OSError:
+                continue
+            if str(root).encode() in cmdline and stat.rpartition(")")[2].split()[0] != "Z":
+                pids.append(int(proc.name))
+    return pids
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT, signal.SIGKILL])
+def test_a_runner_ended_by_a_signal_takes_its_worker_and_scratch_folder(tmp_path: Path,
+                                                                        sig: signal.Signals) -> None:
+    """A fuzz run cut short (``timeout`` sends SIGTERM, Ctrl-C SIGINT) stops its worker and the
+    target it forked, removes its scratch folder, and says so in one line (exit 128 + signal);
+    killed outright (SIGKILL), its worker and target die with it (the folder is left)."""
+    from fuzz.__main__ import _scratch_root
+
+    scratch = Path(_scratch_root() or tempfile.gettempdir())
+    before = set(scratch.glob("scanreg-fuzz-*"))
+    cmd = [sys.executable, "-m", "fuzz", "pose_matrix", "--seconds", "120", "--seed", str(SEED),
+           "--artifacts", str(tmp_path / "a")]
+    with subprocess.Popen(cmd, cwd=REPOSITORY, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                          text=True) as run:
+        root, held, t_end = None, [], time.monotonic() + 60.0
+        try:
+            while time.monotonic() < t_end and run.poll() is None:  # until the target fuzzes
+                new = set(scratch.glob("scanreg-fuzz-*")) - before
+                if new:
+                    root = new.pop()
+                    log = root / "pose_matrix" / "fuzzer.log"
+                    held = _holding(root)
+                    if len(held) == 2 and log.exists() and "INFO: Seed:" in log.read_text(errors="replace"):
+                        break
+                time.sleep(0.1)
+            assert root is not None and len(held) == 2, (root, held)
+            run.send_signal(sig)
+            out, err = run.communicate(timeout=30.0)
+        finally:
+            if run.poll() is None:
+                run.kill()
+        gone_by = time.monotonic() + 10.0
+        while _holding(root) and time.monotonic() < gone_by:
+            time.sleep(0.1)
+        left = _holding(root)
+        for pid in left:
+            os.kill(pid, signal.SIGKILL)
+        assert left == [], f"left running: {left}"
+        if sig == signal.SIGKILL:
+            assert run.returncode == -signal.SIGKILL
+            shutil.rmtree(root, ignore_errors=True)
+            return
+    name = {signal.SIGTERM: "terminated (SIGTERM)", signal.SIGINT: "interrupted (SIGINT)"}[sig]
+    assert run.returncode == 128 + sig, (run.returncode, out, err)
+    assert err.splitlines() == [f"python -m fuzz: {name}; the targets not reported did not finish"], err
+    assert not root.exists() and "Traceback" not in out + err
 
 
 @pytest.mark.slow
