@@ -36,7 +36,7 @@ import signal
 import subprocess
 import sys
 import tempfile
-from collections.abc import Generator
+from collections.abc import Generator, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -123,11 +123,27 @@ def _fuzzer_args(target: str, root: Path, args: argparse.Namespace) -> list[str]
     return flags + [str(corpus), str(workdir / "seeds")]  # new inputs go to the first folder
 
 
+_STOPPING = {signal.SIGINT, signal.SIGTERM}
+
+
+@contextlib.contextmanager
+def _held() -> Iterator[None]:
+    """SIGINT and SIGTERM held back while the block runs (delivered as it ends), so that a
+    second signal cannot cut a clean-up short (the runner has no other thread to take them)."""
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, _STOPPING)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
 def run_targets(names: list[str], args: argparse.Namespace) -> Generator[Outcome, None, None]:
     """Fuzz (or, with ``args.reproduce``, replay files on) each target in a process of its own,
     forked in turn by one worker that imported scanreg once; outcomes as the targets end."""
-    root = Path(tempfile.mkdtemp(prefix="scanreg-fuzz-", dir=_scratch_root()))
+    root: Path | None = None
     try:
+        with _held():  # (a signal now finds the folder made and its removal armed)
+            root = Path(tempfile.mkdtemp(prefix="scanreg-fuzz-", dir=_scratch_root()))
         for name in names:
             (root / name).mkdir()
             (root / name / "args.json").write_text(json.dumps(_fuzzer_args(name, root, args)))
@@ -148,19 +164,25 @@ def run_targets(names: list[str], args: argparse.Namespace) -> Generator[Outcome
                         outcome.runs = len(args.reproduce)
                     yield outcome
             except BaseException:  # a signal, the caller done early (GeneratorExit): the worker too
-                with contextlib.suppress(ProcessLookupError, PermissionError):
+                with _held(), contextlib.suppress(ProcessLookupError, PermissionError):
                     os.killpg(worker.pid, signal.SIGKILL)
                 raise
         if worker.returncode != 0:
             raise SystemExit(f"the fuzz worker failed (exit status {worker.returncode}); see above")
     finally:
+        with _held():
+            _clean_up(root, names, Path(args.artifacts).resolve())
+
+
+def _clean_up(root: Path | None, names: list[str], artifacts: Path) -> None:
+    """The scratch folder removed, and the findings' folders that stayed empty."""
+    if root is not None:
         shutil.rmtree(root, ignore_errors=True)
-        artifacts = Path(args.artifacts).resolve()
-        for name in names:
-            if (artifacts / name).is_dir() and not any((artifacts / name).iterdir()):
-                (artifacts / name).rmdir()
-        if artifacts.is_dir() and not any(artifacts.iterdir()):
-            artifacts.rmdir()
+    for name in names:
+        if (artifacts / name).is_dir() and not any((artifacts / name).iterdir()):
+            (artifacts / name).rmdir()
+    if artifacts.is_dir() and not any(artifacts.iterdir()):
+        artifacts.rmdir()
 
 
 def _report(o: Outcome, verbose: bool) -> None:
@@ -200,43 +222,47 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--reproduce", nargs="+", metavar="FILE", help="replay these inputs, once each")
     parser.add_argument("-v", "--verbose", action="store_true", help="print the fuzzer's whole log")
     args = parser.parse_args(argv)
-
-    if args.targets == ["list"]:
-        for name, why, description in list_targets():
-            print(f"{name:20} {description}" + ("" if why == "ok" else f"  [{why}]"))
-        return 0
-    if args.runs is None and args.seconds is None and not args.reproduce:
-        parser.error("give --runs, --seconds or --reproduce")
-    if args.reproduce and len(args.targets) != 1:
-        parser.error("--reproduce takes one target")
-    names = args.targets
-    if names == ["all"]:
-        listed = list_targets()
-        for name, why, _ in listed:
-            if why != "ok":
-                print(f"{name}: skipped, {why}", flush=True)
-        names = [name for name, why, _ in listed if why == "ok"]
-    status = 0
     # SIGTERM (timeout, kill) ends the run as Ctrl-C does: the worker stopped, the scratch
-    # folder in /dev/shm removed; the exit status is 128 + the signal's number
-    signal.signal(signal.SIGTERM, _terminated)
+    # folder in /dev/shm removed, one line, exit status 128 + the signal's number. SIGINT too
+    # when the runner started with it ignored (a background job of a script)
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    names: list[str] = []
+    reported = 0
     try:
+        if args.targets == ["list"]:
+            for name, why, description in list_targets():
+                print(f"{name:20} {description}" + ("" if why == "ok" else f"  [{why}]"))
+            return 0
+        if args.runs is None and args.seconds is None and not args.reproduce:
+            parser.error("give --runs, --seconds or --reproduce")
+        if args.reproduce and len(args.targets) != 1:
+            parser.error("--reproduce takes one target")
+        names = args.targets
+        if names == ["all"]:
+            listed = list_targets()
+            for name, why, _ in listed:
+                if why != "ok":
+                    print(f"{name}: skipped, {why}", flush=True)
+            names = [name for name, why, _ in listed if why == "ok"]
+        status = 0
         with contextlib.closing(run_targets(names, args)) as outcomes:  # (closed early: cleaned up at once)
             for outcome in outcomes:
                 _report(outcome, args.verbose)
+                reported += 1
                 if outcome.finding in {kind for _, kind in _KINDS}:
                     status = max(status, 1)
                 elif outcome.finding is not None or outcome.returncode != 0:
                     status = 2  # the target could not start (a refused seed, a missing package, ...)
     except KeyboardInterrupt:
-        return _cut_short("interrupted (SIGINT)", signal.SIGINT)
+        return _cut_short("interrupted (SIGINT)", signal.SIGINT, reported, len(names))
     except _Terminated:
-        return _cut_short("terminated (SIGTERM)", signal.SIGTERM)
+        return _cut_short("terminated (SIGTERM)", signal.SIGTERM, reported, len(names))
     return status
 
 
-def _cut_short(what: str, sig: int) -> int:
-    print(f"python -m fuzz: {what}; the targets not reported did not finish", file=sys.stderr)
+def _cut_short(what: str, sig: int, reported: int, total: int) -> int:
+    print(f"python -m fuzz: {what}, {reported} of {total} targets reported", file=sys.stderr)
     return 128 + sig
 
 
@@ -244,8 +270,18 @@ class _Terminated(Exception):
     """SIGTERM, raised in the main thread."""
 
 
-def _terminated(signum: int, frame: object) -> None:
-    raise _Terminated
+_STOPPED: list[int] = []  # the signal that stopped the run
+
+
+def _stop(signum: int, frame: object) -> None:
+    # one stop is enough: the signals after it are held back for good and, if already caught
+    # (Python runs the handler of each signal caught so far, one after another), ignored, so
+    # that none lands in the handling of the first (before the worker is killed, say)
+    signal.pthread_sigmask(signal.SIG_BLOCK, _STOPPING)
+    if _STOPPED:
+        return
+    _STOPPED.append(signum)
+    raise KeyboardInterrupt if signum == signal.SIGINT else _Terminated
 
 
 if __name__ == "__main__":

@@ -14,9 +14,9 @@ import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from collections import defaultdict
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -120,67 +120,85 @@ def test_the_harness_finds_a_planted_bug_by_fuzzing(tmp_path: Path) -> None:
     assert len(saved) == 1 and saved[0].read_bytes().startswith((b"BUG", b"OOM", b"HANG"))
 
 
-def _holding(root: Path) -> list[int]:
-    """The processes whose command line names ``root``: the fuzz worker and its forked target."""
-    pids = []
+def _processes() -> Iterator[tuple[int, int, list[str]]]:
+    """(pid, parent pid, argv) of every live process (zombies left out)."""
     for proc in Path("/proc").iterdir():
         if proc.name.isdigit():
             try:
-                cmdline = (proc / "cmdline").read_bytes()
-                stat = (proc / "stat").read_text()
-            except OSError:
+                argv = (proc / "cmdline").read_bytes().decode(errors="replace").split("\0")
+                state, ppid = (proc / "stat").read_text().rpartition(")")[2].split()[:2]
+            except (OSError, ValueError):
                 continue
-            if str(root).encode() in cmdline and stat.rpartition(")")[2].split()[0] != "Z":
-                pids.append(int(proc.name))
-    return pids
+            if state != "Z":
+                yield int(proc.name), int(ppid), argv
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT, signal.SIGKILL])
+def _holding(root: Path) -> list[int]:
+    """The processes whose command line names ``root``: the fuzz worker and its forked target."""
+    return [pid for pid, _, argv in _processes() if str(root) in argv]
+
+
+def _worker_root(runner: int) -> Path | None:
+    """The scratch folder of the fuzz worker that ``runner`` started, from its command line."""
+    for _, ppid, argv in _processes():
+        if ppid == runner and "fuzz.worker" in argv and "--many" in argv:
+            return Path(argv[argv.index("--many") + 1])
+    return None
+
+
+@pytest.mark.parametrize("sigs", [[signal.SIGTERM], [signal.SIGINT], [signal.SIGKILL],
+                                  [signal.SIGTERM, signal.SIGTERM, signal.SIGINT]],
+                         ids=["SIGTERM", "SIGINT", "SIGKILL", "burst"])
 def test_a_runner_ended_by_a_signal_takes_its_worker_and_scratch_folder(tmp_path: Path,
-                                                                        sig: signal.Signals) -> None:
+                                                                        sigs: list[signal.Signals]) -> None:
     """A fuzz run cut short (``timeout`` sends SIGTERM, Ctrl-C SIGINT) stops its worker and the
     target it forked, removes its scratch folder, and says so in one line (exit 128 + signal);
-    killed outright (SIGKILL), its worker and target die with it (the folder is left)."""
-    from fuzz.__main__ import _scratch_root
-
-    scratch = Path(_scratch_root() or tempfile.gettempdir())
-    before = set(scratch.glob("scanreg-fuzz-*"))
+    killed outright (SIGKILL), its worker and target die with it (the folder is left). Signals
+    in a burst: the first one Python handles stops the run, and the others are ignored (one of
+    them, handled in the handling of the first, once skipped the worker's kill: the run went
+    on for its whole minute)."""
     cmd = [sys.executable, "-m", "fuzz", "pose_matrix", "--seconds", "120", "--seed", str(SEED),
            "--artifacts", str(tmp_path / "a")]
-    with subprocess.Popen(cmd, cwd=REPOSITORY, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                          text=True) as run:
-        root, held, t_end = None, [], time.monotonic() + 60.0
-        try:
-            while time.monotonic() < t_end and run.poll() is None:  # until the target fuzzes
-                new = set(scratch.glob("scanreg-fuzz-*")) - before
-                if new:
-                    root = new.pop()
-                    log = root / "pose_matrix" / "fuzzer.log"
-                    held = _holding(root)
-                    if len(held) == 2 and log.exists() and "INFO: Seed:" in log.read_text(errors="replace"):
-                        break
-                time.sleep(0.1)
-            assert root is not None and len(held) == 2, (root, held)
-            run.send_signal(sig)
-            out, err = run.communicate(timeout=30.0)
-        finally:
-            if run.poll() is None:
-                run.kill()
+    root: Path | None = None
+    try:
+        with subprocess.Popen(cmd, cwd=REPOSITORY, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True) as run:
+            held: list[int] = []
+            t_end = time.monotonic() + 60.0
+            try:
+                while time.monotonic() < t_end and run.poll() is None:  # until the target fuzzes
+                    root = root or _worker_root(run.pid)
+                    if root is not None:
+                        log = root / "pose_matrix" / "fuzzer.log"
+                        held = _holding(root)
+                        fuzzing = log.exists() and "INFO: Seed:" in log.read_text(errors="replace")
+                        if len(held) == 2 and fuzzing:
+                            break
+                    time.sleep(0.1)
+                assert root is not None and len(held) == 2, (root, held)
+                for sig in sigs:
+                    run.send_signal(sig)
+                out, err = run.communicate(timeout=30.0)
+            finally:
+                if run.poll() is None:
+                    run.kill()
         gone_by = time.monotonic() + 10.0
         while _holding(root) and time.monotonic() < gone_by:
             time.sleep(0.1)
-        left = _holding(root)
-        for pid in left:
-            os.kill(pid, signal.SIGKILL)
-        assert left == [], f"left running: {left}"
-        if sig == signal.SIGKILL:
+        assert _holding(root) == [], f"left running: {_holding(root)}"
+        if sigs == [signal.SIGKILL]:
             assert run.returncode == -signal.SIGKILL
-            shutil.rmtree(root, ignore_errors=True)
             return
-    name = {signal.SIGTERM: "terminated (SIGTERM)", signal.SIGINT: "interrupted (SIGINT)"}[sig]
-    assert run.returncode == 128 + sig, (run.returncode, out, err)
-    assert err.splitlines() == [f"python -m fuzz: {name}; the targets not reported did not finish"], err
-    assert not root.exists() and "Traceback" not in out + err
+        sig = signal.Signals(run.returncode - 128) if run.returncode > 128 else None
+        assert sig in sigs, (run.returncode, out, err)  # (in a burst: whichever Python handled first)
+        name = {signal.SIGTERM: "terminated (SIGTERM)", signal.SIGINT: "interrupted (SIGINT)"}[sig]
+        assert err.splitlines() == [f"python -m fuzz: {name}, 0 of 1 targets reported"], err
+        assert not root.exists() and "Traceback" not in out + err
+    finally:  # what a failed run, or SIGKILL, left
+        if root is not None:
+            for pid in _holding(root):
+                os.kill(pid, signal.SIGKILL)
+            shutil.rmtree(root, ignore_errors=True)
 
 
 @pytest.mark.slow
