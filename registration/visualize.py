@@ -374,8 +374,8 @@ _H2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + b"\x00\x00\x00\x04\x00\x00\x
 def check_viewer_url(url: str, what: str = "connect", *, timeout: float = 2.0, wait: float = 0.0) -> None:
     """Raise :class:`InvalidInputError` for a rerun viewer URL that is malformed, where nothing
     listens, or where what listens does not answer as a viewer's gRPC server does (an HTTP/2
-    SETTINGS frame within ``timeout`` seconds; asked of ``rerun+http://`` URLs, the TLS ones are
-    only connected to), when the URL gives a port. Rerun itself keeps retrying an absent viewer
+    SETTINGS frame within ``timeout`` seconds, after a TLS handshake for ``rerun+https://`` and
+    ``rerun://`` URLs), when the URL gives a port. Rerun itself keeps retrying an absent viewer
     for 7 s, then fails the recording; on a listener that is not a viewer (an HTTP/1 server, a
     port that only accepts) it waited for ever when the recording ended. A refused connection is
     tried again for ``wait`` seconds (a viewer that is still starting)."""
@@ -408,11 +408,10 @@ def check_viewer_url(url: str, what: str = "connect", *, timeout: float = 2.0, w
                 continue
             msg = f"{what} {url}: no rerun viewer answers there ({exc.strerror or exc})"
             raise InvalidInputError(msg) from None
-    if not url.startswith("rerun+http://"):  # TLS (rerun:// is rerun+https://): the connection says enough
-        conn.close()
-        return
-    head, ended = b"", "nothing"
     deadline = time.monotonic() + timeout
+    if not url.startswith("rerun+http://"):  # TLS (rerun:// is rerun+https://): the handshake first
+        conn = _tls(conn, host, deadline, f"{what} {url}", timeout)
+    head, ended = b"", "nothing"
     with conn:
         try:
             conn.sendall(_H2_PREFACE)
@@ -432,6 +431,29 @@ def check_viewer_url(url: str, what: str = "connect", *, timeout: float = 2.0, w
         msg = (f"{what} {url}: something listens there but is not a rerun viewer "
                f"(it answered an HTTP/2 greeting with {said} within {timeout:g} s)")
         raise InvalidInputError(msg)
+
+
+def _tls(conn: Any, host: str, deadline: float, where: str, timeout: float) -> Any:
+    """``conn`` after a TLS handshake (offering HTTP/2), done by ``deadline`` (``time.monotonic``),
+    or :class:`InvalidInputError` naming ``where`` and why it failed. The certificate is not
+    checked: the question is whether a viewer answers there, and rerun checks it itself."""
+    import ssl
+    import time
+
+    ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_CLIENT)
+    ctx.check_hostname = False
+    ctx.verify_mode = ssl.CERT_NONE
+    ctx.set_alpn_protocols(["h2"])
+    try:
+        conn.settimeout(max(deadline - time.monotonic(), 1e-3))
+        return ctx.wrap_socket(conn, server_hostname=host)
+    except (ssl.SSLError, OSError) as exc:
+        conn.close()
+        why = "no answer" if isinstance(exc, TimeoutError) else (
+            getattr(exc, "reason", None) or exc.strerror or exc)
+        msg = (f"{where}: something listens there but is not a rerun viewer "
+               f"(no TLS handshake within {timeout:g} s: {why})")
+        raise InvalidInputError(msg) from None
 
 
 def rerun_visualizer(*, save: str | Path | None = None, connect: str | None = None,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -280,12 +281,90 @@ def test_a_listener_that_is_not_a_viewer_is_refused(answer: bytes | None) -> Non
             with pytest.raises(InvalidInputError, match=rf"not a rerun viewer \(it answered an HTTP/2 greeting with "
                                                         rf"{said} within 0.5 s\)$"):
                 check_viewer_url(url, timeout=0.5)
-            # a TLS URL is only connected to (the greeting would need the handshake first)
-            check_viewer_url(f"rerun+https://127.0.0.1:{port}/proxy", timeout=0.5)
+            # a TLS URL: the handshake first, which a listener that only accepts never answers
+            refused = r"not a rerun viewer \(no TLS handshake within 0.5 s: no answer\)$"
+            with pytest.raises(InvalidInputError, match=refused):
+                check_viewer_url(f"rerun+https://127.0.0.1:{port}/proxy", timeout=0.5)
         finally:
             done.set()
             th.join(5)
         assert not th.is_alive()
+
+
+@pytest.fixture(scope="module")
+def self_signed(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """(certificate, key) of a self-signed certificate made by ``openssl``."""
+    import shutil
+
+    if shutil.which("openssl") is None:
+        pytest.skip("the openssl command is not installed: no certificate to test TLS with")
+    d = tmp_path_factory.mktemp("tls")
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1",
+                    "-nodes", "-keyout", str(d / "key.pem"), "-out", str(d / "cert.pem"), "-days", "2",
+                    "-subj", "/CN=viewer"], check=True, capture_output=True, timeout=30)
+    return d / "cert.pem", d / "key.pem"
+
+
+# a SETTINGS frame, empty: what a viewer's gRPC server answers the greeting with
+_SETTINGS = b"\x00\x00\x00\x04\x00\x00\x00\x00\x00"
+
+
+@pytest.mark.parametrize("server", ["viewer over TLS", "silent over TLS", "viewer without TLS"])
+def test_a_tls_url_is_asked_for_the_greeting_after_the_handshake(self_signed: tuple[Path, Path],
+                                                                 server: str) -> None:
+    """``rerun+https://`` and ``rerun://``: a TLS handshake (any certificate: rerun checks it
+    itself), then the HTTP/2 greeting as over plain TCP. A server that shakes hands and answers
+    the greeting passes; one that shakes hands and says nothing, or does not speak TLS, is
+    refused, with why."""
+    import ssl
+    import threading
+
+    from registration.visualize import _H2_PREFACE
+
+    ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+    ctx.load_cert_chain(*self_signed)
+    ctx.set_alpn_protocols(["h2"])
+    greeted: list[bytes] = []
+    with socket.socket() as srv:
+        srv.bind(("127.0.0.1", 0))
+        srv.listen()
+        port = srv.getsockname()[1]
+
+        def serve() -> None:
+            for _ in range(2):  # the two URL forms
+                raw, _ = srv.accept()
+                raw.settimeout(5.0)
+                plain = server == "viewer without TLS"
+                with raw if plain else ctx.wrap_socket(raw, server_side=True) as conn:
+                    got = b""
+                    with contextlib.suppress(OSError):
+                        while len(got) < len(_H2_PREFACE) and (more := conn.recv(128)):
+                            got += more
+                    greeted.append(got)
+                    with contextlib.suppress(OSError):
+                        if server != "silent over TLS":
+                            conn.sendall(_SETTINGS)
+                        while conn.recv(128):  # until the check closes its end
+                            pass
+
+        th = threading.Thread(target=serve, daemon=True)
+        th.start()
+        try:
+            for url in (f"rerun+https://127.0.0.1:{port}/proxy", f"rerun://127.0.0.1:{port}/proxy"):
+                if server == "viewer over TLS":
+                    check_viewer_url(url, timeout=1.0)
+                    continue
+                why = ("it answered an HTTP/2 greeting with nothing within 1 s" if server == "silent over TLS"
+                       else "no TLS handshake within 1 s: [A-Z_]+")  # (OpenSSL's reason: WRONG_VERSION_NUMBER)
+                refused = (rf"^connect {re.escape(url)}: something listens there but is not a rerun viewer "
+                           rf"\({why}\)$")
+                with pytest.raises(InvalidInputError, match=refused):
+                    check_viewer_url(url, timeout=1.0)
+        finally:
+            th.join(10)
+    assert not th.is_alive()
+    if server != "viewer without TLS":  # the greeting came through the handshake, whole
+        assert greeted == [_H2_PREFACE] * 2, greeted
 
 
 def _end_group(proc: subprocess.Popen[bytes]) -> None:
