@@ -355,7 +355,7 @@ def test_a_tls_url_is_asked_for_the_greeting_after_the_handshake(self_signed: tu
                     check_viewer_url(url, timeout=1.0)
                     continue
                 why = ("it answered an HTTP/2 greeting with nothing within 1 s" if server == "silent over TLS"
-                       else "no TLS handshake within 1 s: [A-Z_]+")  # (OpenSSL's reason: WRONG_VERSION_NUMBER)
+                       else "no TLS handshake within 1 s: [A-Z_]+")  # (OpenSSL's: WRONG_VERSION_NUMBER)
                 refused = (rf"^connect {re.escape(url)}: something listens there but is not a rerun viewer "
                            rf"\({why}\)$")
                 with pytest.raises(InvalidInputError, match=refused):
