@@ -23,7 +23,7 @@ from registration.io import write_points
 from registration.poses import write_pose
 
 from .conftest import assert_pose_close
-from .test_service_support import running_service, synthetic_pair, wait_for, worker_pids
+from .test_service_support import processes, running_service, synthetic_pair, wait_for, worker_pids
 
 ALIGN_FIELDS = {"transformation", "success", "fitness", "inlier_rmse", "num_inliers", "num_correspondences",
                 "timings"}
@@ -277,13 +277,7 @@ def test_an_interrupted_run_leaves_out_as_it_was(scans: tuple[Path, np.ndarray],
 
 def _group(pgid: int) -> list[int]:
     """The processes of process group ``pgid`` (not the zombies)."""
-    found = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        with contextlib.suppress(OSError, ValueError, IndexError):
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-            if int(fields[2]) == pgid and fields[0] != "Z":
-                found.append(int(stat.parent.name))
-    return found
+    return [p.pid for p in processes() if p.pgid == pgid]
 
 
 @pytest.mark.parametrize(("sig", "when"), [(signal.SIGINT, "starting"), (signal.SIGINT, "running"),

@@ -16,12 +16,13 @@ import subprocess
 import sys
 import time
 from collections import defaultdict
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
 from fuzz.targets import TARGETS, available
+
+from .test_service_support import processes
 
 REPOSITORY = Path(__file__).resolve().parents[1]
 
@@ -120,29 +121,16 @@ def test_the_harness_finds_a_planted_bug_by_fuzzing(tmp_path: Path) -> None:
     assert len(saved) == 1 and saved[0].read_bytes().startswith((b"BUG", b"OOM", b"HANG"))
 
 
-def _processes() -> Iterator[tuple[int, int, list[str]]]:
-    """(pid, parent pid, argv) of every live process (zombies left out)."""
-    for proc in Path("/proc").iterdir():
-        if proc.name.isdigit():
-            try:
-                argv = (proc / "cmdline").read_bytes().decode(errors="replace").split("\0")
-                state, ppid = (proc / "stat").read_text().rpartition(")")[2].split()[:2]
-            except (OSError, ValueError):
-                continue
-            if state != "Z":
-                yield int(proc.name), int(ppid), argv
-
-
 def _holding(root: Path) -> list[int]:
     """The processes whose command line names ``root``: the fuzz worker and its forked target."""
-    return [pid for pid, _, argv in _processes() if str(root) in argv]
+    return [p.pid for p in processes() if str(root) in p.argv]
 
 
 def _worker_root(runner: int) -> Path | None:
     """The scratch folder of the fuzz worker that ``runner`` started, from its command line."""
-    for _, ppid, argv in _processes():
-        if ppid == runner and "fuzz.worker" in argv and "--many" in argv:
-            return Path(argv[argv.index("--many") + 1])
+    for p in processes():
+        if p.ppid == runner and "fuzz.worker" in p.argv and "--many" in p.argv:
+            return Path(p.argv[p.argv.index("--many") + 1])
     return None
 
 

@@ -13,6 +13,7 @@ import socket
 import subprocess
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -227,6 +228,31 @@ def stopped(*pids: int) -> Iterator[None]:
         for pid in held:
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGCONT)
+
+
+@dataclass(frozen=True)
+class Process:
+    """A live process as ``/proc`` shows it."""
+
+    pid: int
+    ppid: int
+    pgid: int
+    argv: list[str]
+
+
+def processes() -> list[Process]:
+    """Every live process (zombies left out: they wait only for their parent), from ``/proc``."""
+    found = []
+    for proc in Path("/proc").iterdir():
+        if proc.name.isdigit():
+            try:
+                state, ppid, pgid = (proc / "stat").read_text().rpartition(")")[2].split()[:3]
+                argv = (proc / "cmdline").read_bytes().decode(errors="replace").split("\0")
+            except (OSError, ValueError):
+                continue
+            if state != "Z":
+                found.append(Process(int(proc.name), int(ppid), int(pgid), argv))
+    return found
 
 
 def worker_pids(pids: list[int]) -> list[int]:
